@@ -1,0 +1,35 @@
+# Set-up and entry points. `make repro` and `make test` create the environment when it is missing.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
+export DVC_NO_ANALYTICS := 1
+export MLFLOW_DISABLE_TELEMETRY := true
+export RAY_USAGE_STATS_ENABLED := 0
+export SDL_VIDEODRIVER := dummy
+export SDL_AUDIODRIVER := dummy
+export MPLCONFIGDIR := $(CURDIR)/.cache/matplotlib
+
+.PHONY: env repro test test-slow bench clean-env
+
+env: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet uv==0.13.14
+	$(VENV)/bin/uv pip install --python $(PY) --compile-bytecode $(FIND_LINKS) -e '.[dev]'
+	touch $@
+
+repro: env
+	$(VENV)/bin/dvc repro
+
+test: env
+	$(PY) -m pytest -q
+
+test-slow: env
+	$(PY) -m pytest -q -m slow
+
+bench: env
+	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+
+clean-env:
+	rm -rf $(VENV)

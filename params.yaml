@@ -1,0 +1,119 @@
+data:
+  source: highway_env
+  root: ''
+  out: data/shards
+  max_files: 0
+  on_error: skip
+  samples_per_shard: 256
+  navsim_split: mini
+  highway_env:
+    envs:
+    - highway-v0
+    - merge-v0
+    - roundabout-v0
+    - intersection-v0
+    episodes_per_env: 6
+    episode_seconds: 14.0
+    seed: 0
+    test_episodes_per_env: 2
+  commonroad:
+    min_track_s: 5.5
+    stride_s: 0.5
+    smoothing_window: 9
+    smoothing_order: 2
+    test_locations:
+    - USA_Peach
+    test_window_fraction: 0.2
+  render:
+    enabled: true
+    width: 128
+    height: 64
+    fov_deg: 70.0
+    camera_yaws_deg:
+    - 55.0
+    - 0.0
+    - -55.0
+    camera_height_m: 1.6
+    max_distance_m: 80.0
+tokens:
+  x_min: -10.0
+  x_max: 90.0
+  y_min: -30.0
+  y_max: 30.0
+  resolution: 0.25
+model:
+  size: tiny
+  d_model: 0
+  n_layers: 0
+  n_heads: 0
+  ffn_hidden: 0
+  action_ffn_hidden: 0
+  vit_d_model: 0
+  vit_layers: 0
+  vit_heads: 0
+  patch_size: 0
+  dropout: 0.0
+loss:
+  use_dlm: true
+  use_sap: true
+  use_field: true
+  lambda_sap: 0.5
+  lambda_field: 0.1
+  beta_min: 0.7
+  beta_max: 1.3
+  alpha_max_deg: 8.0
+  r_dac: 1.0
+  eps_safe: 0.5
+train:
+  max_steps: 300
+  batch_size: 32
+  lr: 0.0003
+  weight_decay: 0.01
+  warmup_steps: 20
+  accelerator: auto
+  devices: auto
+  num_nodes: 1
+  strategy: auto
+  precision: 32-true
+  gradient_clip_val: 1.0
+  checkpoint_every: 100
+  num_workers: 0
+  shuffle_buffer: 512
+  seed: 0
+  out: outputs/sft
+  resume: ''
+pdms:
+  processes: 1
+decode:
+  n_goals: 1
+  top_k: 16
+  nms_radius_m: 1.2
+  s_draft: 3
+  k_edit: 2
+  edit_threshold: 0.9
+  temperature: 1.0
+  greedy: true
+eval:
+  checkpoint: outputs/sft/last.ckpt
+  out: outputs/evaluate
+  max_samples: 0
+  best_of: 6
+  figures: 4
+rl:
+  n_goals: 3
+  drafts_per_goal: 2
+  clip_eps: 0.2
+  lambda_kl: 0.01
+  credit_edit: true
+  inner_steps: 2
+  steps: 30
+  scenes_per_step: 8
+  lr: 1.0e-05
+  reward_workers: 2
+  ray_address: ''
+  checkpoint: outputs/sft/last.ckpt
+  out: outputs/rl
+tracking:
+  tracking_uri: ''
+  experiment: reflectdrive2
+

@@ -1,0 +1,1 @@
+"""ReflectDrive-2: the library every stage calls."""
