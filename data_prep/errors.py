@@ -1,0 +1,44 @@
+"""Bad-input handling shared by every source: errors that name the file and the field, and the skip policy.
+
+A source raises DataError for anything malformed. `SkipReport.handle` either re-raises it
+(`data.on_error=raise`) or counts it by reason (`skip`), so the manifest can say what was dropped and why.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+
+class DataError(ValueError):
+    def __init__(self, file: str, field: str, expected: str, reason: str | None = None):
+        self.file, self.field, self.expected = str(file), field, expected
+        self.reason = reason or field
+        super().__init__(f"{self.file}: field '{field}': expected {expected}")
+
+
+@dataclass
+class SkipReport:
+    on_error: str = "skip"  # skip | raise
+    counts: Counter = field(default_factory=Counter)
+    examples: dict[str, str] = field(default_factory=dict)  # first message per reason
+
+    def __post_init__(self) -> None:
+        if self.on_error not in ("skip", "raise"):
+            raise ValueError(f"data.on_error: expected 'skip' or 'raise', got '{self.on_error}'")
+
+    def handle(self, err: DataError) -> None:
+        """Raise (on_error=raise) or record the error and let the caller drop the sample or file."""
+        if self.on_error == "raise":
+            raise err
+        self.counts[err.reason] += 1
+        self.examples.setdefault(err.reason, str(err))
+
+    def skip(self, reason: str, message: str = "") -> None:
+        """A sample dropped by design (too short a track, ...), never an error."""
+        self.counts[reason] += 1
+        if message:
+            self.examples.setdefault(reason, message)
+
+    def as_dict(self) -> dict:
+        return {"counts": dict(sorted(self.counts.items())), "examples": dict(sorted(self.examples.items()))}
