@@ -1,0 +1,34 @@
+"""Shared test fixtures. Tests that read ../shared skip, saying why, where it is absent (a user's fresh clone)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED = Path(os.environ.get("REFLECTDRIVE_SHARED", REPO.parent / "shared"))
+NGSIM_DIR = SHARED / "data" / "commonroad_ngsim"
+PDMS_GOLDEN_DIR = SHARED / "reference" / "pdms_golden"
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+
+
+def require_dir(path: Path) -> Path:
+    if not path.is_dir():
+        pytest.skip(f"{path} is absent (../shared is only laid out for CI and developers, not a fresh clone)")
+    return path
+
+
+@pytest.fixture
+def ngsim_dir() -> Path:
+    return require_dir(NGSIM_DIR)
+
+
+@pytest.fixture
+def pdms_golden_dir() -> Path:
+    return require_dir(PDMS_GOLDEN_DIR)
