@@ -9,7 +9,7 @@ export SDL_VIDEODRIVER := dummy
 export SDL_AUDIODRIVER := dummy
 export MPLCONFIGDIR := $(CURDIR)/.cache/matplotlib
 
-.PHONY: env repro test test-slow bench clean-env
+.PHONY: env repro test test-slow bench clean-env params
 
 env: $(VENV)/.installed
 
@@ -20,7 +20,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 repro: env
-	$(VENV)/bin/dvc repro
+	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc repro
 
 test: env
 	$(PY) -m pytest -q
@@ -33,3 +33,7 @@ bench: env
 
 clean-env:
 	rm -rf $(VENV)
+
+# Rewrite params.yaml from the schema's defaults (after adding a setting to pipeline/config.py).
+params: env
+	$(PY) -c "from omegaconf import OmegaConf; from pipeline.config import Config; print(OmegaConf.to_yaml(OmegaConf.structured(Config)), end='')" > params.yaml

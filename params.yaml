@@ -4,26 +4,35 @@ data:
   out: data/shards
   max_files: 0
   on_error: skip
-  samples_per_shard: 256
+  samples_per_shard: 64
+  processes: 0
   navsim_split: mini
+  navsim_maps_root: ''
+  navsim_test_fraction: 0.2
   highway_env:
     envs:
     - highway-v0
     - merge-v0
     - roundabout-v0
     - intersection-v0
-    episodes_per_env: 6
-    episode_seconds: 14.0
+    episodes_per_env: 8
+    episode_seconds: 20.0
     seed: 0
     test_episodes_per_env: 2
+    stride_s: 0.5
+    map_step_m: 2.0
+    max_lane_length_m: 50.0
+    map_margin_m: 100.0
   commonroad:
     min_track_s: 5.5
     stride_s: 0.5
     smoothing_window: 9
     smoothing_order: 2
+    derivative_window: 21
     test_locations:
     - USA_Peach
     test_window_fraction: 0.2
+    radius_m: 100.0
   render:
     enabled: true
     width: 128
@@ -34,12 +43,15 @@ data:
     - 0.0
     - -55.0
     camera_height_m: 1.6
+    camera_x_m: 1.5
+    camera_pitch_deg: 0.0
     max_distance_m: 80.0
+    supersample: 2
 tokens:
-  x_min: -10.0
-  x_max: 90.0
-  y_min: -30.0
-  y_max: 30.0
+  x_min: -6.0
+  x_max: 130.0
+  y_min: -32.0
+  y_max: 32.0
   resolution: 0.25
 model:
   size: tiny
@@ -51,8 +63,13 @@ model:
   vit_d_model: 0
   vit_layers: 0
   vit_heads: 0
+  vit_ffn_hidden: 0
   patch_size: 0
+  camera_pool: 0
   dropout: 0.0
+  image_height: 64
+  image_width: 128
+  instruction_tokens: 16
 loss:
   use_dlm: true
   use_sap: true
@@ -66,10 +83,11 @@ loss:
   eps_safe: 0.5
 train:
   max_steps: 300
-  batch_size: 32
+  batch_size: 16
   lr: 0.0003
   weight_decay: 0.01
   warmup_steps: 20
+  min_lr_ratio: 0.1
   accelerator: auto
   devices: auto
   num_nodes: 1
@@ -77,16 +95,20 @@ train:
   precision: 32-true
   gradient_clip_val: 1.0
   checkpoint_every: 100
-  num_workers: 0
+  log_every: 1
+  val_every: 0
+  val_batches: 0
+  num_workers: 1
   shuffle_buffer: 512
   seed: 0
   out: outputs/sft
   resume: ''
 pdms:
   processes: 1
+  scene_cache_size: 64
 decode:
   n_goals: 1
-  top_k: 16
+  top_k: 256
   nms_radius_m: 1.2
   s_draft: 3
   k_edit: 2
@@ -96,9 +118,22 @@ decode:
 eval:
   checkpoint: outputs/sft/last.ckpt
   out: outputs/evaluate
+  label: SFT
   max_samples: 0
+  batch_size: 16
   best_of: 6
   figures: 4
+  seed: 0
+  device: auto
+  sweep: all
+  sweep_samples: 64
+  sweep_steps: 6
+  sweep_radii:
+  - 0.0
+  - 0.6
+  - 1.2
+  - 2.4
+  - 4.8
 rl:
   n_goals: 3
   drafts_per_goal: 2
@@ -110,10 +145,14 @@ rl:
   scenes_per_step: 8
   lr: 1.0e-05
   reward_workers: 2
+  reward_worker_cpus: 1.0
+  reward_chunk_scenes: 1
+  reward_timeout_s: 300.0
+  reward_start_timeout_s: 600.0
+  reward_max_retries: 3
   ray_address: ''
   checkpoint: outputs/sft/last.ckpt
   out: outputs/rl
 tracking:
   tracking_uri: ''
   experiment: reflectdrive2
-

@@ -16,6 +16,9 @@ class DataError(ValueError):
         self.reason = reason or field
         super().__init__(f"{self.file}: field '{field}': expected {expected}")
 
+    def __reduce__(self):  # survive pickling across process pools and DataLoader workers
+        return (DataError, (self.file, self.field, self.expected, self.reason))
+
 
 @dataclass
 class SkipReport:

@@ -19,10 +19,14 @@ DEFAULT_PARAMS = Path(__file__).resolve().parent.parent / "params.yaml"
 @dataclass
 class HighwayEnvConfig:
     envs: list[str] = field(default_factory=lambda: ["highway-v0", "merge-v0", "roundabout-v0", "intersection-v0"])
-    episodes_per_env: int = 6
-    episode_seconds: float = 14.0
+    episodes_per_env: int = 8
+    episode_seconds: float = 20.0
     seed: int = 0
     test_episodes_per_env: int = 2  # the last episodes of each env form the test split
+    stride_s: float = 0.5  # one sample every stride_s of each episode
+    map_step_m: float = 2.0  # lane centrelines and boundaries sampled every map_step_m along the lane
+    max_lane_length_m: float = 50.0  # longer highway-env lanes are cut into map lanes of at most this length
+    map_margin_m: float = 100.0  # the map keeps the roads within this distance of the recorded traffic
 
 
 @dataclass
@@ -31,8 +35,10 @@ class CommonRoadConfig:
     stride_s: float = 0.5
     smoothing_window: int = 9  # Savitzky-Golay window (10 Hz samples) applied to NGSIM positions
     smoothing_order: int = 2
+    derivative_window: int = 21  # wider window for velocity, acceleration and heading (9 leaves p99 |a| ~6 m/s2)
     test_locations: list[str] = field(default_factory=lambda: ["USA_Peach"])  # split by location prefix
     test_window_fraction: float = 0.2  # plus this share of each other location's traffic windows
+    radius_m: float = 100.0  # agents and map objects kept within this distance of the ego (NAVSIM: 100 m)
 
 
 @dataclass
@@ -43,7 +49,10 @@ class RenderConfig:
     fov_deg: float = 70.0
     camera_yaws_deg: list[float] = field(default_factory=lambda: [55.0, 0.0, -55.0])  # left-front, front, right-front
     camera_height_m: float = 1.6
+    camera_x_m: float = 1.5  # mounting point ahead of the rear axle
+    camera_pitch_deg: float = 0.0  # downward tilt
     max_distance_m: float = 80.0
+    supersample: int = 2  # drawn at this multiple of the resolution, then box-filtered (anti-aliasing)
 
 
 @dataclass
@@ -53,8 +62,11 @@ class DataConfig:
     out: str = "data/shards"
     max_files: int = 0  # 0 = all
     on_error: str = "skip"  # skip | raise
-    samples_per_shard: int = 256
-    navsim_split: str = "mini"
+    samples_per_shard: int = 64  # several shards per split even for the default data: workers and ranks split by shard
+    processes: int = 0  # worker processes for prepare; 0 = one per available CPU core, 1 = in-process
+    navsim_split: str = "mini"  # OpenScene split folder(s) under navsim_logs/, comma-separated ("trainval,test")
+    navsim_maps_root: str = ""  # nuPlan maps root (NUPLAN_MAPS_ROOT); empty = <root>/maps
+    navsim_test_fraction: float = 0.2  # with one split: share of its logs (by log-name hash) that form the test split
     highway_env: HighwayEnvConfig = field(default_factory=HighwayEnvConfig)
     commonroad: CommonRoadConfig = field(default_factory=CommonRoadConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -62,11 +74,14 @@ class DataConfig:
 
 @dataclass
 class TokenConfig:
-    x_min: float = -10.0
-    x_max: float = 90.0
-    y_min: float = -30.0
-    y_max: float = 30.0
-    resolution: float = 0.25  # metres per bin, both axes
+    # Ego frame at t0, 4 s horizon. Measured expert endpoints: NGSIM x <= 72 m, |y| <= 20 m (Lankershim turns);
+    # highway-env x <= 97 m (highway), |y| <= 28.6 m (intersection turns); NGSIM's top speed, 29 m/s, is 116 m.
+    # SAP's beta up to 1.3 and alpha up to 8 deg move those further out; x < 0 only for a stopped ego's jitter.
+    x_min: float = -6.0
+    x_max: float = 130.0
+    y_min: float = -32.0
+    y_max: float = 32.0
+    resolution: float = 0.25  # metres per bin, both axes; each range must be a whole number of bins
 
 
 @dataclass
@@ -75,13 +90,18 @@ class ModelConfig:
     d_model: int = 0  # 0 = from the size preset
     n_layers: int = 0
     n_heads: int = 0
-    ffn_hidden: int = 0
-    action_ffn_hidden: int = 0
+    ffn_hidden: int = 0  # full FFN of prompt tokens
+    action_ffn_hidden: int = 0  # compact action-expert FFN of the 16 action tokens (paper: 4096 -> 1024)
     vit_d_model: int = 0
     vit_layers: int = 0
     vit_heads: int = 0
+    vit_ffn_hidden: int = 0
     patch_size: int = 0
+    camera_pool: int = 0  # average-pool ViT patch tokens k x k before the backbone (fewer prompt tokens)
     dropout: float = 0.0
+    image_height: int = 64  # camera images the ViT takes; must match the shards' cameras (data.render)
+    image_width: int = 128
+    instruction_tokens: int = 16  # instruction words kept (padded / truncated to this many)
 
 
 @dataclass
@@ -100,21 +120,25 @@ class LossConfig:
 
 @dataclass
 class TrainConfig:
-    max_steps: int = 300
-    batch_size: int = 32
-    lr: float = 3.0e-4
-    weight_decay: float = 0.01
-    warmup_steps: int = 20
-    accelerator: str = "auto"
-    devices: str = "auto"
+    max_steps: int = 300  # optimizer steps (the default data/shards run takes a few minutes on a 2-core CPU)
+    batch_size: int = 16  # samples per step and per device
+    lr: float = 3.0e-4  # AdamW peak learning rate
+    weight_decay: float = 0.01  # on weight matrices and embeddings, not on biases and norms
+    warmup_steps: int = 20  # linear warmup, then cosine decay to min_lr_ratio * lr at max_steps
+    min_lr_ratio: float = 0.1
+    accelerator: str = "auto"  # Lightning: auto | cpu | gpu | ...
+    devices: str = "auto"  # Lightning: auto | a count ("2") | ids ("0,1")
     num_nodes: int = 1
-    strategy: str = "auto"  # auto | ddp | ...
-    precision: str = "32-true"
-    gradient_clip_val: float = 1.0
-    checkpoint_every: int = 100
-    num_workers: int = 0
+    strategy: str = "auto"  # auto | ddp | ... (Lightning strategy names)
+    precision: str = "32-true"  # Lightning: 32-true | bf16-mixed | 16-mixed
+    gradient_clip_val: float = 1.0  # clip the gradient norm to this; 0 = off
+    checkpoint_every: int = 100  # steps between checkpoints (out/checkpoints/step-NNNNNN.ckpt and out/last.ckpt)
+    log_every: int = 1  # steps between MLflow metric rows
+    val_every: int = 0  # steps between validations on the test split during training; 0 = only at the end
+    val_batches: int = 0  # batches per validation during training; 0 = the whole test split (the end: always whole)
+    num_workers: int = 1  # DataLoader worker processes per device (each needs its own train shard); 0 = in-process
     shuffle_buffer: int = 512
-    seed: int = 0
+    seed: int = 0  # data order and every random draw are functions of (seed, step, rank): resumes are exact
     out: str = "outputs/sft"
     resume: str = ""  # checkpoint path, or "last" to continue out/last.ckpt
 
@@ -122,27 +146,36 @@ class TrainConfig:
 @dataclass
 class PDMSConfig:
     processes: int = 1  # parallel processes when scoring many scenes
+    scene_cache_size: int = 64  # scenes (with their PDM-Closed rollout) a Scorer keeps for repeated calls
 
 
 @dataclass
 class DecodeConfig:
-    n_goals: int = 1
-    top_k: int = 16
-    nms_radius_m: float = 1.2
-    s_draft: int = 3
-    k_edit: int = 2
+    n_goals: int = 1  # goals kept after NMS (1: the single-trajectory mode, the most confident goal)
+    top_k: int = 256  # candidate pool: the top_k most probable goal cells (0.25 m bins: 256 cover ~16 m^2)
+    nms_radius_m: float = 1.2  # a candidate closer than this to a kept goal is suppressed
+    s_draft: int = 3  # parallel drafting steps (1 ... 14)
+    k_edit: int = 2  # AutoEdit rounds
     edit_threshold: float = 0.9  # commit replacements at non-goal positions whose current token has p < this
-    temperature: float = 1.0
-    greedy: bool = True
+    temperature: float = 1.0  # of the sampling policy (goals, drafting, AutoEdit) when greedy is off
+    greedy: bool = True  # False: sample every step from softmax(logits / temperature)
 
 
 @dataclass
 class EvalConfig:
     checkpoint: str = "outputs/sft/last.ckpt"
     out: str = "outputs/evaluate"
+    label: str = "SFT"  # the checkpoint's training regime, naming the planner's rows of the table
     max_samples: int = 0  # 0 = the whole test split
-    best_of: int = 6
-    figures: int = 4
+    batch_size: int = 16  # scenes planned together (each with best_of goals); <= pdms.scene_cache_size
+    best_of: int = 6  # goals decoded per scene; goal 0 gives the single-trajectory rows, all give best-of-N
+    figures: int = 4  # scenes per qualitative figure
+    seed: int = 0  # of the sampling generator when decode.greedy is off
+    device: str = "auto"  # auto (cuda when available) | cpu | cuda | cuda:N
+    sweep: str = "all"  # none | draft_edit | goals | all: the inference-budget sweeps (paper Figs. 6-7)
+    sweep_samples: int = 64  # test samples the sweeps use (the first ones; 0 = the same as the evaluation)
+    sweep_steps: int = 6  # draft_edit: S_draft = 1 ... this, K = 0 ... this
+    sweep_radii: list[float] = field(default_factory=lambda: [0.0, 0.6, 1.2, 2.4, 4.8])  # goals: NMS radii (m)
 
 
 @dataclass
@@ -157,7 +190,12 @@ class RLConfig:
     scenes_per_step: int = 8
     lr: float = 1.0e-5
     reward_workers: int = 2
-    ray_address: str = ""  # empty: RAY_ADDRESS or a local ray.init()
+    reward_worker_cpus: float = 1.0  # Ray CPUs each reward actor reserves
+    reward_chunk_scenes: int = 1  # scenes (each with its G candidates) per actor call
+    reward_timeout_s: float = 300.0  # a call running longer counts as a hung worker: killed, replaced, retried
+    reward_start_timeout_s: float = 600.0  # workers must be up by then (a cluster may have to add nodes first)
+    reward_max_retries: int = 3  # retries of one chunk after its worker died or hung, then the step fails
+    ray_address: str = ""  # RAY_ADDRESS wins; empty: a `ray start` cluster on this machine, else a local ray.init()
     checkpoint: str = "outputs/sft/last.ckpt"
     out: str = "outputs/rl"
 

@@ -32,3 +32,15 @@ def ngsim_dir() -> Path:
 @pytest.fixture
 def pdms_golden_dir() -> Path:
     return require_dir(PDMS_GOLDEN_DIR)
+
+
+@pytest.fixture(scope="module")
+def short_tmp_dir():
+    """A temp folder with a short path: Ray's Unix sockets live under it, and their paths stop at 107 bytes,
+    which pytest's own tmp paths (/tmp/pytest-of-root/pytest-NNN/...) can exceed."""
+    import shutil
+    import tempfile
+
+    path = Path(tempfile.mkdtemp(prefix="rd2-", dir="/tmp"))
+    yield path
+    shutil.rmtree(path, ignore_errors=True)

@@ -1,0 +1,10 @@
+"""Decision - draft - reflect decoding (paper §4): goal proposal by top-k + NMS, masked drafting, AutoEdit,
+the batched loop with its recorded rollout, and the PDMS evaluation of the decoded plans."""
+
+from pipeline.decode.goals import Goals, nms, propose_goals
+from pipeline.decode.plan import Plans, plan, plan_cached
+from pipeline.decode.policy import Sampling
+from pipeline.decode.steps import PHASES, Rollout, replay_log_probs, run_steps
+
+__all__ = ["Goals", "PHASES", "Plans", "Rollout", "Sampling", "nms", "plan", "plan_cached", "propose_goals",
+           "replay_log_probs", "run_steps"]

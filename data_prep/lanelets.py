@@ -1,0 +1,152 @@
+"""A CommonRoad lanelet network -> MapData (global frame, no route): nuPlan-style polygon layers and lanes.
+
+- Lane per lanelet: centreline = mean of the left and right bounds; successors; left/right = the adjacent
+  lanelets with the same driving direction (an opposite-direction neighbour is not a lane to change to);
+  speed limit where the file has one.
+- LANE polygon per lanelet (left bound, then the right bound reversed), LANE_CONNECTOR for intersection
+  lanelets.
+- ROADBLOCK polygons: groups of laterally adjacent same-direction lanelets outside intersections, so a lane
+  change between adjacent lanes stays inside one drivable polygon.
+- INTERSECTION polygons: one per 2020a intersection element, else per touching group of intersection
+  lanelets.
+
+Intersection lanelets: a 2020a file's `intersection` elements (the incomings' right/straight/left
+successors). Where a file has none (every 2018b file), a geometric rule: a lanelet is in an intersection if
+it crosses another lanelet it is unrelated to (overlap over CROSSING_AREA_M2; related = itself, predecessor
+or successor, a neighbour, or sharing a predecessor (diverging) or successor (merging) with it), or if it
+diverges from or merges with such a crossing lanelet (the right turns of the same approach). Merges and
+splits alone (ramps, driveways) do not make an intersection. On the NGSIM maps this marks the Lankershim and
+Peachtree junctions and nothing on US-101.
+
+Polygon unions are closed by CLOSING_M (buffer out, then in) so that the float-level slivers between
+neighbouring lanelets' bounds do not split a roadblock; holes are dropped (MapPolygon has an exterior only).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from data_prep.commonroad_xml import XmlLanelet, XmlScenario
+from data_prep.errors import DataError
+from pipeline.scene import Lane, MapData, MapPolygon
+
+CROSSING_AREA_M2 = 1.0
+CLOSING_M = 0.1
+
+
+def lanelet_map(scn: XmlScenario) -> MapData:
+    lanelets = scn.lanelets
+    polys = {ll.id: _lanelet_polygon(scn.path, ll) for ll in lanelets}
+    if scn.intersections:
+        junctions = [list(group) for group in scn.intersections if group]
+    else:
+        crossing = sorted(crossing_lanelets(lanelets, polys))
+        junctions = _groups(crossing, _touching_pairs(crossing, polys))
+    inside = {i for group in junctions for i in group}
+    lanes = [
+        Lane(
+            id=ll.id,
+            centerline=(0.5 * (ll.left + ll.right)).astype(np.float32),
+            successors=list(ll.successors),
+            left=ll.adj_left if ll.adj_left_same else None,
+            right=ll.adj_right if ll.adj_right_same else None,
+            speed_limit=ll.speed_limit,
+        )
+        for ll in lanelets
+    ]
+    polygons = [MapPolygon(ll.id, "LANE_CONNECTOR" if ll.id in inside else "LANE", _ring(polys[ll.id]))
+                for ll in lanelets]
+    outside = [ll for ll in lanelets if ll.id not in inside]
+    for k, group in enumerate(_groups([ll.id for ll in outside], _same_direction_pairs(outside))):
+        polygons += _union_polygons(f"roadblock:{k}", "ROADBLOCK", [polys[i] for i in group])
+    for k, group in enumerate(junctions):
+        polygons += _union_polygons(f"intersection:{k}", "INTERSECTION", [polys[i] for i in group])
+    return MapData(polygons=polygons, lanes=lanes, route=np.zeros((0, 2), np.float32), route_lane_ids=[])
+
+
+def crossing_lanelets(lanelets: list[XmlLanelet], polys: dict[str, shapely.Polygon]) -> set[str]:
+    """The geometric intersection rule of the module docstring."""
+    by_id = {ll.id: ll for ll in lanelets}
+    ids = [ll.id for ll in lanelets]
+    geoms = np.array([polys[i] for i in ids], dtype=object)
+    a, b = shapely.STRtree(geoms).query(geoms, predicate="intersects")
+    pairs = [(ids[i], ids[j]) for i, j in zip(a, b) if i < j and not _related(by_id[ids[i]], by_id[ids[j]])]
+    if not pairs:
+        return set()
+    area = shapely.area(shapely.intersection(np.array([polys[x] for x, _ in pairs], dtype=object),
+                                             np.array([polys[y] for _, y in pairs], dtype=object)))
+    crossing = {i for (x, y), ar in zip(pairs, area) if ar > CROSSING_AREA_M2 for i in (x, y)}
+    siblings = {ll.id for ll in lanelets if ll.id not in crossing and any(
+        _shares_end(ll, by_id[c]) for c in crossing)}
+    return crossing | siblings
+
+
+def _related(x: XmlLanelet, y: XmlLanelet) -> bool:
+    return (
+        y.id in x.successors or y.id in x.predecessors or x.id in y.successors or x.id in y.predecessors
+        or y.id in (x.adj_left, x.adj_right) or x.id in (y.adj_left, y.adj_right) or _shares_end(x, y)
+    )
+
+
+def _shares_end(x: XmlLanelet, y: XmlLanelet) -> bool:
+    return bool(set(x.predecessors) & set(y.predecessors) or set(x.successors) & set(y.successors))
+
+
+def _lanelet_polygon(path: str, ll: XmlLanelet) -> shapely.Polygon:
+    where = f"lanelet[id={ll.id}]"
+    if len(ll.left) != len(ll.right):
+        raise DataError(path, f"{where}/rightBound/point",
+                        f"as many points as leftBound ({len(ll.left)}), got {len(ll.right)}", reason="bad_lanelet")
+    poly = shapely.Polygon(np.vstack([ll.left, ll.right[::-1]]))
+    if not poly.is_valid or poly.area <= 0:
+        raise DataError(path, f"{where}/leftBound",
+                        f"left and right bounds that enclose an area without crossing ({shapely.is_valid_reason(poly)})",
+                        reason="bad_lanelet")
+    return poly
+
+
+def _ring(poly: shapely.Polygon) -> np.ndarray:
+    return np.asarray(poly.exterior.coords, np.float32)
+
+
+def _same_direction_pairs(lanelets: list[XmlLanelet]) -> list[tuple[str, str]]:
+    ids = {ll.id for ll in lanelets}
+    return [(ll.id, other) for ll in lanelets
+            for other, same in ((ll.adj_left, ll.adj_left_same), (ll.adj_right, ll.adj_right_same))
+            if same and other in ids]
+
+
+def _touching_pairs(ids: list[str], polys: dict[str, shapely.Polygon]) -> list[tuple[str, str]]:
+    if not ids:
+        return []
+    geoms = np.array([polys[i] for i in ids], dtype=object)
+    a, b = shapely.STRtree(geoms).query(geoms, predicate="intersects")
+    return [(ids[i], ids[j]) for i, j in zip(a, b) if i < j]
+
+
+def _groups(ids: list[str], pairs: list[tuple[str, str]]) -> list[list[str]]:
+    """Connected components (union-find), each in the order of `ids`, ordered by their first member."""
+    parent = {i: i for i in ids}
+
+    def root(x: str) -> str:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for x, y in pairs:
+        parent[root(x)] = root(y)
+    groups: dict[str, list[str]] = {}
+    for i in ids:
+        groups.setdefault(root(i), []).append(i)
+    return list(groups.values())
+
+
+def _union_polygons(prefix: str, kind: str, polys: list[shapely.Polygon]) -> list[MapPolygon]:
+    union = shapely.union_all(polys).buffer(CLOSING_M, join_style="mitre").buffer(-CLOSING_M, join_style="mitre")
+    parts = list(union.geoms) if hasattr(union, "geoms") else [union]
+    parts = [p for p in parts if p.area > 0]
+    if len(parts) == 1:
+        return [MapPolygon(prefix, kind, _ring(parts[0]))]
+    return [MapPolygon(f"{prefix}.{k}", kind, _ring(p)) for k, p in enumerate(parts)]

@@ -1,0 +1,85 @@
+"""The training reader: a webdataset pipeline that streams Samples from the shards of a prepared folder.
+
+Stages: shard list -> shard order shuffled by (seed, epoch), identically on every node -> split by node
+(torch.distributed rank) -> split by DataLoader worker -> tar records, each shard's sample count checked against
+the manifest -> a sample shuffle buffer seeded by (seed, epoch, rank, worker) -> decoded Samples.
+
+Shards are whole units of work per worker, so a DataLoader with more workers than shards leaves some idle, and
+under DDP every rank needs at least one shard. The epoch counters live in the pipeline object: with DataLoader
+workers, `persistent_workers=True` keeps them, so each epoch gets a new order.
+"""
+
+from __future__ import annotations
+
+import functools
+import random
+from typing import Any, Iterator
+
+import webdataset as wds
+
+from data_prep.shards import decode_record, iter_records, join_location, read_manifest, split_shards
+from pipeline.config import Config
+
+
+def shard_urls(location: str, split: str) -> tuple[list[str], dict[str, int]]:
+    """The shard URLs of one split of a prepared folder (local directory or URL prefix that webdataset's
+    gopen opens: http(s)://, gs://, ais://, ...), and each one's sample count from its manifest."""
+    shards = split_shards(read_manifest(location), split)
+    urls = [join_location(str(location), s["name"]) for s in shards]
+    return urls, dict(zip(urls, (s["samples"] for s in shards)))
+
+
+def _expand_shards(src: Iterator[dict], expected: dict[str, int] | None) -> Iterator[dict[str, Any]]:
+    for item in src:
+        yield from iter_records(item["url"], None if expected is None else expected.get(item["url"]))
+
+
+class _SampleShuffle(wds.PipelineStage):
+    """A shuffle buffer whose order depends only on (seed, epoch, rank, worker): reproducible runs, and
+    different orders per worker and per epoch."""
+
+    def __init__(self, bufsize: int, seed: int):
+        self.bufsize, self.seed, self.epoch = bufsize, seed, -1
+
+    def run(self, src: Iterator) -> Iterator:
+        self.epoch += 1
+        rank, _, worker, _ = wds.utils.pytorch_worker_info()
+        rng = random.Random(f"{self.seed}:{self.epoch}:{rank}:{worker}")
+        return wds.shuffle(self.bufsize, initial=self.bufsize, rng=rng)(src)
+
+
+def sample_pipeline(urls: list[str], *, expected_samples: dict[str, int] | None = None, shuffle: bool = True,
+                    shuffle_buffer: int = 512, seed: int = 0) -> wds.DataPipeline:
+    """Samples from explicit shard URLs (anything webdataset opens, `pipe:` included). `expected_samples`
+    (url -> count) turns on the per-shard truncation check. Without shuffling, samples come in shard order,
+    each node and worker reading its share."""
+    if not urls:
+        raise ValueError("no shard URLs to read")
+    if shuffle and shuffle_buffer < 1:
+        raise ValueError(f"shuffle_buffer: expected a positive size, got {shuffle_buffer}")
+    return wds.DataPipeline(
+        wds.SimpleShardList(urls),
+        wds.detshuffle(len(urls), initial=len(urls), seed=seed) if shuffle else None,
+        wds.split_by_node,
+        wds.split_by_worker,
+        functools.partial(_expand_shards, expected=expected_samples),
+        _SampleShuffle(shuffle_buffer, seed) if shuffle else None,
+        wds.map(decode_record),
+    )
+
+
+def training_stream(location: str, split: str = "train", *, shuffle: bool = True, shuffle_buffer: int = 512,
+                    seed: int = 0) -> wds.DataPipeline:
+    """Samples of one split of a prepared folder, as an IterableDataset for torch's DataLoader
+    (`batch_size=None` with a collate step composed on, or a `collate_fn` that takes lists of Samples)."""
+    urls, counts = shard_urls(location, split)
+    if not urls:
+        raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
+    return sample_pipeline(urls, expected_samples=counts, shuffle=shuffle, shuffle_buffer=shuffle_buffer, seed=seed)
+
+
+def stream_from_config(cfg: Config, split: str = "train", location: str | None = None) -> wds.DataPipeline:
+    """`training_stream` with the config's settings: the train split shuffled with `train.shuffle_buffer` and
+    `train.seed`, other splits in order; `location` defaults to `data.out`."""
+    return training_stream(location or cfg.data.out, split, shuffle=split == "train",
+                           shuffle_buffer=cfg.train.shuffle_buffer, seed=cfg.train.seed)

@@ -1,0 +1,49 @@
+"""AutoEdit (paper §4.3, eqs. 13-14): K token-to-token rounds on the concrete trajectory.
+
+Each round feeds the current tokens x^(k) -- no [MASK] -- through the same model, proposes a replacement at
+every position, and commits it where the commit mask m^(k) says:
+
+    m_i = [i is not a goal position] * [p(x_i^(k) | x^(k), c) < decode.edit_threshold] * [x^_i != x_i^(k)]
+
+i.e. the low-confidence non-goal tokens whose proposal differs (a commit that keeps the token is no
+transition). x^(k+1) = m * x^ + (1 - m) * x^(k). The goal tokens never change and nothing becomes [MASK]:
+proposals come from logits in which [MASK] is -inf.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+
+from pipeline.decode.policy import Sampling, choose_tokens
+from pipeline.decode.steps import Step, StepResult
+from pipeline.tokens import ACTION_TOKENS, GOAL_POSITIONS
+
+
+def editable_positions(device: torch.device | str | None = None) -> torch.Tensor:
+    """(16,) bool: every position but the goal's."""
+    editable = torch.ones(ACTION_TOKENS, dtype=torch.bool, device=device)
+    editable[list(GOAL_POSITIONS)] = False
+    return editable
+
+
+def check_threshold(threshold: float) -> None:
+    if not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"decode.edit_threshold: expected a probability in [0, 1], got {threshold}")
+
+
+def autoedit_step(logits: torch.Tensor, tokens: torch.Tensor, threshold: float, sampling: Sampling) -> StepResult:
+    """One round on (R, 16) concrete tokens with their (R, 16, V) logits."""
+    choice = choose_tokens(logits, sampling)
+    current = torch.log_softmax(logits.float(), dim=-1).gather(-1, tokens[..., None])[..., 0]
+    low_confidence = current < torch.log(torch.tensor(threshold, device=tokens.device))
+    commit = editable_positions(tokens.device) & low_confidence & (choice.tokens != tokens)
+    return StepResult(torch.where(commit, choice.tokens, tokens), commit, choice.log_prob)
+
+
+def autoedit_steps(k_edit: int, threshold: float, sampling: Sampling) -> list[Step]:
+    if k_edit < 0:
+        raise ValueError(f"decode.k_edit: expected >= 0 AutoEdit rounds, got {k_edit}")
+    check_threshold(threshold)
+    return [Step("edit", functools.partial(autoedit_step, threshold=threshold, sampling=sampling))] * k_edit

@@ -1,0 +1,106 @@
+"""The evaluate stage's outputs under eval.out: metrics.json, table.md, the qualitative figures and the sweeps.
+
+    outputs/evaluate/metrics.json           means x100 per method (human, constant_velocity, pdm_closed, draft,
+                                            autoedit, best_of_N) and counts
+    outputs/evaluate/table.md               the same as a markdown table
+    outputs/evaluate/figures/goals.png      goal hypotheses, opacity by PDMS (paper Fig. 2)
+    outputs/evaluate/figures/autoedit.png   drafts semi-transparent, final plans solid (paper Figs. 4-5)
+    outputs/evaluate/sweeps/draft_edit.{csv,png}   PDMS vs S_draft and K (Fig. 6)
+    outputs/evaluate/sweeps/goals.{csv,png}        best-of-N PDMS vs N and the NMS radius (Fig. 7)
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+from pipeline import viz
+from pipeline.config import Config
+from pipeline.decode.draft import DRAFT_POSITIONS
+from pipeline.decode.evaluation import SWEEPS, evaluate, markdown_table, sweep_draft_edit, sweep_goals
+from pipeline.io import atomic_write_bytes, atomic_write_json
+from pipeline.model.planner import Planner
+from pipeline.scene import Sample
+
+SWEEP_FILES = {"draft_edit": ("sweeps/draft_edit.csv", "sweeps/draft_edit.png"),
+               "goals": ("sweeps/goals.csv", "sweeps/goals.png")}
+
+
+@dataclass
+class Report:
+    summary: dict  # what metrics.json holds
+    table: str
+    sweeps: dict[str, list[dict]] = field(default_factory=dict)  # sweep name -> rows
+    files: list[Path] = field(default_factory=list)  # everything written, for MLflow
+
+
+def sweeps_to_run(ev) -> tuple[str, ...]:
+    """The sweeps eval.sweep names, with their settings checked before any work starts."""
+    if ev.sweep not in SWEEPS:
+        raise ValueError(f"eval.sweep: expected one of {SWEEPS}, got '{ev.sweep}'")
+    names = ("draft_edit", "goals") if ev.sweep == "all" else () if ev.sweep == "none" else (ev.sweep,)
+    if "draft_edit" in names and not 1 <= ev.sweep_steps <= DRAFT_POSITIONS:
+        raise ValueError(f"eval.sweep_steps: expected 1 ... {DRAFT_POSITIONS}, got {ev.sweep_steps}")
+    if "goals" in names and (not ev.sweep_radii or min(ev.sweep_radii) < 0):
+        raise ValueError(f"eval.sweep_radii: expected NMS radii >= 0 m, got {list(ev.sweep_radii)}")
+    return names
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg: Config,
+               progress: Callable[[int], None] | None = None) -> Report:
+    """Evaluate, sweep and write everything under cfg.eval.out. `samples(n)` yields the first n test samples
+    (0: all); `progress(n)` is told each time the evaluation has scored n more."""
+    ev, out = cfg.eval, Path(cfg.eval.out)
+    sweeps = sweeps_to_run(ev)
+    result = evaluate(planner, samples(int(ev.max_samples)), cfg, progress)
+    summary = result.summary()
+    report = Report(summary, markdown_table(summary, ev.label, int(ev.best_of)))
+    atomic_write_json(out / "metrics.json", summary)
+    atomic_write_bytes(out / "table.md", report.table.encode())
+    report.files += [out / "metrics.json", out / "table.md"]
+    figures = [("figures/goals.png", result.goal_figures, viz.goals_panel,
+                f"Goal hypotheses (final plans, opacity = PDMS); the {len(result.goal_figures)} test scenes "
+                "with the widest PDMS spread over goals"),
+               ("figures/autoedit.png", result.edit_figures, viz.autoedit_panel,
+                "AutoEdit: drafts semi-transparent, final plans solid, PDMS draft\u2192final; the "
+                f"{len(result.edit_figures)} test scenes AutoEdit changed most")]
+    for name, scenes, panel, title in figures:
+        if scenes:
+            viz.save_figure(viz.scene_grid(scenes, panel, title), out / name)
+            report.files.append(out / name)
+
+    n_sweep = int(ev.sweep_samples) or int(ev.max_samples)
+    for name in SWEEP_FILES:
+        csv_path, png_path = (out / p for p in SWEEP_FILES[name])
+        if name not in sweeps:  # a previous run's sweep would pass for this one's
+            csv_path.unlink(missing_ok=True)
+            png_path.unlink(missing_ok=True)
+            continue
+        if name == "draft_edit":
+            rows = sweep_draft_edit(planner, samples(n_sweep), cfg, int(ev.sweep_steps))
+            fig = viz.sweep_draft_edit_figure(rows)
+        else:
+            rows = sweep_goals(planner, samples(n_sweep), cfg, list(ev.sweep_radii), int(ev.best_of))
+            fig = viz.sweep_goals_figure(rows)
+        write_csv(csv_path, rows)
+        viz.save_figure(fig, png_path)
+        report.sweeps[name] = rows
+        report.files += [csv_path, png_path]
+    return report
+
+
+def first_samples(source: Callable[[], Iterable[Sample]]) -> Callable[[int], Iterable[Sample]]:
+    """n -> the first n samples of a fresh pass over source() (0: all of them)."""
+    return lambda n: itertools.islice(source(), n or None)

@@ -1,0 +1,111 @@
+"""Samples -> the planner's batched prompt inputs: cameras, instruction word ids, ego-state features.
+
+Cameras stay uint8 in the batch (4x less to move between loader workers and to the device); the model turns
+them into floats on the device with `cameras_to_float`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from data_prep.errors import DataError
+from pipeline.model.spec import N_CAMERAS, N_FRAMES, ModelSpec
+from pipeline.scene import EGO_HISTORY_FIELDS, HISTORY_STEPS, PLAN_DT, Sample
+
+PAD, UNK = 0, 1
+# The instruction channel's fixed word vocabulary: commands and maneuver hints as the sources phrase them.
+WORDS = (
+    "[PAD]", "[UNK]",
+    "turn", "left", "right", "straight", "go", "proceed", "continue", "keep", "stay", "follow", "drive",
+    "lane", "lanes", "change", "merge", "overtake", "pass", "exit", "enter", "take", "join", "leave",
+    "at", "the", "to", "into", "onto", "in", "on", "through", "ahead", "and", "then", "a", "of", "for", "with",
+    "intersection", "junction", "roundabout", "ramp", "highway", "road", "street", "route", "lead", "vehicle",
+    "car", "traffic", "next", "current", "first", "second", "third",
+    "slow", "down", "speed", "up", "accelerate", "decelerate", "brake", "stop", "yield", "wait", "maintain",
+    "cruise", "gap", "close", "distance", "u-turn", "unknown", "command", "no", "forward", "given",
+)
+WORD_IDS = {w: i for i, w in enumerate(WORDS)}
+_WORD = re.compile(r"[a-z]+(?:-[a-z]+)?")
+
+EGO_FEATURES = 10  # per history frame, see ego_features()
+_POS_SCALE, _VEL_SCALE, _ACC_SCALE, _YAW_RATE_SCALE = 10.0, 10.0, 3.0, 0.5  # rough magnitudes -> O(1)
+_F = {name: i for i, name in enumerate(EGO_HISTORY_FIELDS)}
+
+
+def encode_instruction(text: str, length: int) -> np.ndarray:
+    """Lower-cased words -> `length` ids: unknown words are [UNK], the rest padded with [PAD] or cut."""
+    ids = [WORD_IDS.get(w, UNK) for w in _WORD.findall(text.lower())][:length]
+    return np.array(ids + [PAD] * (length - len(ids)), dtype=np.int64)
+
+
+def ego_features(history: np.ndarray) -> np.ndarray:
+    """(4, 7) x, y, heading, vx, vy, ax, ay -> (4, 10): position, heading as sin/cos, velocity, acceleration,
+    speed and yaw rate (heading difference over 0.5 s, the first frame taking the second's), scaled to O(1)."""
+    h = history[:, _F["heading"]]
+    dh = np.angle(np.exp(1j * np.diff(h))) / PLAN_DT
+    yaw_rate = np.concatenate([dh[:1], dh])
+    v = history[:, [_F["vx"], _F["vy"]]]
+    return np.concatenate(
+        [
+            history[:, [_F["x"], _F["y"]]] / _POS_SCALE,
+            np.sin(h)[:, None], np.cos(h)[:, None],
+            v / _VEL_SCALE,
+            history[:, [_F["ax"], _F["ay"]]] / _ACC_SCALE,
+            np.linalg.norm(v, axis=1, keepdims=True) / _VEL_SCALE,
+            yaw_rate[:, None] / _YAW_RATE_SCALE,
+        ],
+        axis=1,
+    ).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class PlannerInputs:
+    cameras: torch.Tensor  # (B, 2, 3, H, W, 3) uint8: frames x cams (left-front, front, right-front)
+    instruction: torch.Tensor  # (B, L) int64 word ids, PAD-padded
+    ego: torch.Tensor  # (B, 4, EGO_FEATURES) float32
+
+    @property
+    def batch_size(self) -> int:
+        return self.cameras.shape[0]
+
+    def to(self, device: torch.device | str) -> "PlannerInputs":
+        return replace(self, **{k: getattr(self, k).to(device) for k in ("cameras", "instruction", "ego")})
+
+
+def _check(sample: Sample, spec: ModelSpec) -> None:
+    cams = sample.cameras
+    want = (N_FRAMES, N_CAMERAS, spec.image_height, spec.image_width, 3)
+    if cams is None:
+        raise DataError(sample.key, "cameras", f"{want} uint8 images (enable data.render for sources without cameras)")
+    if cams.shape != want or cams.dtype != np.uint8:
+        raise DataError(
+            sample.key, "cameras",
+            f"{want} uint8 (model.image_height/width must match the shards), got {cams.shape} {cams.dtype}",
+        )
+    hist, want = sample.ego_history, (HISTORY_STEPS, len(EGO_HISTORY_FIELDS))
+    if hist.shape != want:
+        raise DataError(sample.key, "ego_history", f"shape {want}, got {hist.shape}")
+    if not np.isfinite(hist).all():
+        raise DataError(sample.key, "ego_history", "finite values, got NaN or infinity")
+
+
+def inputs_from_samples(samples: Sequence[Sample], spec: ModelSpec) -> PlannerInputs:
+    """Batch Samples into prompt inputs. Bad cameras or ego history raise DataError naming the sample."""
+    for s in samples:
+        _check(s, spec)
+    return PlannerInputs(
+        cameras=torch.from_numpy(np.stack([s.cameras for s in samples])),
+        instruction=torch.from_numpy(np.stack([encode_instruction(s.instruction, spec.instruction_tokens)
+                                               for s in samples])),
+        ego=torch.from_numpy(np.stack([ego_features(s.ego_history.astype(np.float64)) for s in samples])),
+    )
+
+
+def cameras_to_float(cameras: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(B, 2, 3, H, W, 3) uint8 -> (B, 2, 3, 3, H, W) in [-1, 1]."""
+    return cameras.permute(0, 1, 2, 5, 3, 4).to(dtype) / 127.5 - 1.0

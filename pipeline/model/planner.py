@@ -1,0 +1,158 @@
+"""The ReflectDrive-2 planner: camera/instruction/ego prompt, shared backbone, action head, goal posterior.
+
+    planner = build_planner(cfg)                       # or Planner(resolve_spec(cfg.model), tokenizer)
+    cache = planner.encode_prompt(inputs)              # once per scene
+    goal = planner.goal_posterior(cache)               # (B, n_x, n_y)
+    logits = planner.action_logits(cache, tokens, rows)  # (B', 16, V): many drafts per scene, one prompt pass
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from pipeline.config import Config
+from pipeline.model.backbone import PlannerBlock, attention_mask, prompt_mask
+from pipeline.model.inputs import EGO_FEATURES, PAD, WORDS, PlannerInputs, cameras_to_float
+from pipeline.model.kv import PromptCache
+from pipeline.model.spec import ModelSpec, resolve_spec
+from pipeline.model.vit import CameraEncoder
+from pipeline.scene import HISTORY_STEPS
+from pipeline.tokens import ACTION_TOKENS, TrajectoryTokenizer
+
+
+class Planner(nn.Module):
+    def __init__(self, spec: ModelSpec, tokenizer: TrajectoryTokenizer):
+        super().__init__()
+        self.spec, self.tokenizer = spec, tokenizer
+        d = spec.d_model
+        self.camera_encoder = CameraEncoder(spec)
+        self.instruction_emb = nn.Embedding(len(WORDS), d)
+        self.ego_proj = nn.Linear(EGO_FEATURES, d)
+        self.action_emb = nn.Embedding(tokenizer.vocab_size, d)
+        self.pos_emb = nn.Parameter(torch.zeros(spec.prompt_length + ACTION_TOKENS, d))
+        last = spec.n_layers - 1
+        self.blocks = nn.ModuleList(PlannerBlock(spec, prompt_ffn=i < last) for i in range(spec.n_layers))
+        self.final_norm = nn.RMSNorm(d)
+        self.action_head = nn.Linear(d, tokenizer.vocab_size, bias=False)
+        self.register_buffer("vocab_valid", tokenizer.position_vocab_mask(), persistent=False)
+        self.apply(_init_weights)
+        for p in (self.pos_emb, self.camera_encoder.patch_pos, self.camera_encoder.camera_emb,
+                  self.camera_encoder.time_emb):
+            nn.init.normal_(p, std=0.02)
+
+    # --- embeddings -------------------------------------------------------------------------------------
+    def embed_prompt(self, inputs: PlannerInputs) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> prompt tokens (B, P, d) [cameras | instruction | ego] and their validity (B, P)."""
+        spec = self.spec
+        if inputs.instruction.shape[1] != spec.instruction_tokens:
+            raise ValueError(f"instruction: expected {spec.instruction_tokens} word ids per sample "
+                             f"(model.instruction_tokens), got {inputs.instruction.shape[1]}")
+        if inputs.ego.shape[1:] != (HISTORY_STEPS, EGO_FEATURES):
+            raise ValueError(f"ego: expected (B, {HISTORY_STEPS}, {EGO_FEATURES}), got {tuple(inputs.ego.shape)}")
+        dtype = self.pos_emb.dtype
+        cams = self.camera_encoder(cameras_to_float(inputs.cameras, dtype))
+        x = torch.cat([cams, self.instruction_emb(inputs.instruction), self.ego_proj(inputs.ego.to(dtype))], 1)
+        words = inputs.instruction != PAD
+        cams_valid = words.new_ones(inputs.batch_size, spec.camera_tokens)
+        ego_valid = words.new_ones(inputs.batch_size, HISTORY_STEPS)
+        valid = torch.cat([cams_valid, words, ego_valid], dim=1)
+        return x + self.pos_emb[: spec.prompt_length], valid
+
+    def embed_actions(self, action_tokens: torch.Tensor) -> torch.Tensor:
+        if action_tokens.ndim != 2 or action_tokens.shape[1] != ACTION_TOKENS:
+            raise ValueError(f"action_tokens: expected (B, {ACTION_TOKENS}), got {tuple(action_tokens.shape)}")
+        return self.action_emb(action_tokens) + self.pos_emb[self.spec.prompt_length :]
+
+    def _logits(self, h_action: torch.Tensor) -> torch.Tensor:
+        logits = self.action_head(self.final_norm(h_action))
+        return logits.masked_fill(~self.vocab_valid, float("-inf"))
+
+    # --- cached path --------------------------------------------------------------------------------------
+    def encode_prompt(self, inputs: PlannerInputs) -> PromptCache:
+        x, valid = self.embed_prompt(inputs)
+        mask = prompt_mask(valid)
+        keys, values = [], []
+        for block in self.blocks:
+            x, k, v = block.prompt_step(x, mask)
+            keys.append(k)
+            values.append(v)
+        return PromptCache(tuple(keys), tuple(values), valid)
+
+    def action_logits(self, cache: PromptCache, action_tokens: torch.Tensor,
+                      rows: torch.Tensor | None = None) -> torch.Tensor:
+        """(B', 16) ids -> (B', 16, V) logits, -inf outside each position's axis. `rows` (B',) int64 maps each
+        action row to its prompt row in the cache (None: row i uses prompt row i)."""
+        if rows is None and action_tokens.shape[0] != cache.batch_size:
+            raise ValueError(f"action_tokens: {action_tokens.shape[0]} rows for a cache of {cache.batch_size}; "
+                             "pass rows= to map each action row to its prompt row")
+        if rows is not None and rows.shape != (action_tokens.shape[0],):
+            raise ValueError(f"rows: expected shape ({action_tokens.shape[0]},), got {tuple(rows.shape)}")
+        x = self.embed_actions(action_tokens)
+        valid = cache.valid(rows)
+        for i, block in enumerate(self.blocks):
+            k, v = cache.layer(i, rows)
+            x = block.action_step(x, k, v, valid)
+        return self._logits(x)
+
+    def goal_log_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """(B', n_x, n_y) log p(x8, y8) from a pass over a fully masked action block."""
+        n = cache.batch_size if rows is None else rows.shape[0]
+        masked = torch.full((n, ACTION_TOKENS), self.tokenizer.mask_id, dtype=torch.long,
+                            device=cache.prompt_valid.device)
+        return self.tokenizer.goal_log_posterior(self.action_logits(cache, masked, rows))
+
+    def goal_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
+        return self.goal_log_posterior(cache, rows).exp()
+
+    # --- joint path (reference) ---------------------------------------------------------------------------
+    def hidden_states(self, inputs: PlannerInputs, action_tokens: torch.Tensor) -> torch.Tensor:
+        """The joint sequence [prompt | action] through every block: (B, P + 16, d), before the final norm."""
+        prompt, valid = self.embed_prompt(inputs)
+        x = torch.cat([prompt, self.embed_actions(action_tokens)], dim=1)
+        mask = attention_mask(valid, ACTION_TOKENS)
+        for block in self.blocks:
+            x = block(x, mask, self.spec.prompt_length)
+        return x
+
+    def forward(self, inputs: PlannerInputs, action_tokens: torch.Tensor) -> torch.Tensor:
+        """(B, 16) ids -> (B, 16, V) logits in one joint pass (no cache)."""
+        return self._logits(self.hidden_states(inputs, action_tokens)[:, self.spec.prompt_length :])
+
+
+def _init_weights(m: nn.Module) -> None:
+    if isinstance(m, (nn.Linear, nn.Embedding)):
+        nn.init.normal_(m.weight, std=0.02)
+        if getattr(m, "bias", None) is not None:
+            nn.init.zeros_(m.bias)
+
+
+def build_planner(cfg: Config) -> Planner:
+    return Planner(resolve_spec(cfg.model), TrajectoryTokenizer(cfg.tokens))
+
+
+_COMPONENTS = (  # (component, parameter-name predicate), first match wins
+    ("vit_projection", lambda n: n.startswith("camera_encoder.proj.")),
+    ("vit", lambda n: n.startswith("camera_encoder.")),
+    ("prompt_embeddings", lambda n: n.split(".")[0] in ("instruction_emb", "ego_proj", "pos_emb")),
+    ("action_embedding", lambda n: n.startswith("action_emb.")),
+    ("attention", lambda n: ".attn" in n),
+    ("action_ffn", lambda n: ".action_ffn" in n),
+    ("prompt_ffn", lambda n: ".ffn" in n),
+    ("action_head", lambda n: n.split(".")[0] in ("final_norm", "action_head")),
+)
+
+
+def parameter_counts(model: Planner) -> dict[str, int]:
+    """Parameters by component, plus `camera_encoder` (ViT + projection), `backbone` (the rest) and `total`.
+    Works on the meta device."""
+    counts = {name: 0 for name, _ in _COMPONENTS}
+    for pname, p in model.named_parameters():
+        component = next((c for c, pred in _COMPONENTS if pred(pname)), None)
+        if component is None:
+            raise KeyError(f"parameter '{pname}' belongs to no component")
+        counts[component] += p.numel()
+    counts["camera_encoder"] = counts["vit"] + counts["vit_projection"]
+    counts["backbone"] = sum(counts[c] for c, _ in _COMPONENTS) - counts["camera_encoder"]
+    counts["total"] = counts["camera_encoder"] + counts["backbone"]
+    return counts

@@ -1,0 +1,124 @@
+"""Training batches from the shard stream: Samples -> (PlannerInputs, SupervisedTargets), built in loader workers.
+
+The train split is read as an endless stream per rank (epoch after epoch of data_prep.stream's pipeline, whose
+shard and sample orders are functions of (seed, epoch, rank, worker)), so batch k of a rank is a fixed function
+of k. Resuming at step s fast-forwards it: each worker skips the batches it produced before s. A DataLoader
+hands out batches round-robin starting at worker 0, while batch s belongs to worker s mod W, so the workers
+before that one first yield a `Skip` marker, which `DropSkips` removes: the resumed loader then continues the
+exact sequence of the uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Iterator, Sequence
+
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from data_prep.stream import training_stream
+from pipeline.config import Config
+from pipeline.losses import SupervisedTargets, TargetBuilder
+from pipeline.model.inputs import PlannerInputs, inputs_from_samples
+from pipeline.model.spec import resolve_spec
+from pipeline.scene import Sample
+from pipeline.tokens import TrajectoryTokenizer
+
+
+@dataclass(frozen=True)
+class Batch:
+    inputs: PlannerInputs
+    targets: SupervisedTargets
+    keys: tuple[str, ...]  # Sample.key of each row: which samples a step saw
+
+    @property
+    def size(self) -> int:
+        return len(self.keys)
+
+    def to(self, device: torch.device | str) -> "Batch":
+        return Batch(self.inputs.to(device), self.targets.to(device), self.keys)
+
+
+class Skip:
+    """Placeholder batch a worker yields so that the DataLoader's round-robin starts at the right worker."""
+
+
+class BatchCollator:
+    """Samples -> Batch: the prompt inputs and the supervised targets (tokens, and the DAC cost field when the
+    field loss is on). Runs in the loader workers, where the per-sample rasterisation is spread out."""
+
+    def __init__(self, cfg: Config):
+        self.spec = resolve_spec(cfg.model)
+        self.targets = TargetBuilder(TrajectoryTokenizer(cfg.tokens), cfg.loss)
+
+    def __call__(self, samples: Sequence[Sample]) -> Batch:
+        return Batch(inputs_from_samples(samples, self.spec), self.targets(samples), tuple(s.key for s in samples))
+
+
+def _worker() -> tuple[int, int]:
+    info = get_worker_info()
+    return (info.id, info.num_workers) if info is not None else (0, 1)
+
+
+class TrainBatches(IterableDataset):
+    """Endless shuffled batches of the train split for this rank, starting at batch `start_step`."""
+
+    def __init__(self, cfg: Config, location: str, start_step: int = 0):
+        if cfg.train.batch_size < 1:
+            raise ValueError(f"train.batch_size: expected a positive count, got {cfg.train.batch_size}")
+        self.location, self.start_step = location, start_step
+        self.batch_size, self.shuffle_buffer, self.seed = cfg.train.batch_size, cfg.train.shuffle_buffer, cfg.train.seed
+        self.collate = BatchCollator(cfg)
+
+    def _samples(self) -> Iterator[Sample]:
+        stream = training_stream(self.location, "train", shuffle=True, shuffle_buffer=self.shuffle_buffer,
+                                 seed=self.seed)
+        for epoch in itertools.count():
+            n = 0
+            for sample in stream:  # each pass over the pipeline is the next epoch's order
+                n += 1
+                yield sample
+            if n == 0:
+                worker, workers = _worker()
+                raise RuntimeError(f"{self.location}: loader worker {worker} of {workers} got no train samples in "
+                                   f"epoch {epoch} (fewer train shards than ranks x workers?)")
+
+    def __iter__(self) -> Iterator[Batch | Skip]:
+        worker, workers = _worker()
+        done = max(0, -(-(self.start_step - worker) // workers))  # this worker's batches before start_step
+        if worker < self.start_step % workers:
+            yield Skip()
+        samples = self._samples()
+        for _ in itertools.islice(samples, done * self.batch_size):
+            pass
+        while True:
+            yield self.collate(list(itertools.islice(samples, self.batch_size)))
+
+
+class SplitBatches(IterableDataset):
+    """One pass over a split in shard order (this rank's and worker's shards), the last batch possibly short."""
+
+    def __init__(self, cfg: Config, location: str, split: str, batch_size: int):
+        self.location, self.split, self.batch_size = location, split, batch_size
+        self.collate = BatchCollator(cfg)
+
+    def __iter__(self) -> Iterator[Batch]:
+        samples = iter(training_stream(self.location, self.split, shuffle=False))
+        while chunk := list(itertools.islice(samples, self.batch_size)):
+            yield self.collate(chunk)
+
+
+class DropSkips:
+    """Iterates a DataLoader of TrainBatches without the Skip markers."""
+
+    def __init__(self, loader: DataLoader):
+        self.loader = loader
+
+    def __iter__(self) -> Iterator[Batch]:
+        return (b for b in self.loader if not isinstance(b, Skip))
+
+
+def unbatched(x):
+    """collate_fn for batch_size=None loaders whose dataset yields finished batches."""
+    return x

@@ -1,0 +1,69 @@
+"""Stage `evaluate`: PDMS on the test split of the draft, the plan after AutoEdit and best-of-N, next to the
+human log, constant velocity and PDM-Closed; the qualitative figures and the inference-budget sweeps.
+
+    python -m stages.evaluate [key=value ...]      e.g. eval.checkpoint=outputs/sft/last.ckpt data.out=data/ngsim
+                                                   eval.max_samples=500 eval.sweep=none
+
+Writes metrics.json, table.md, figures/ and sweeps/ under eval.out (see pipeline.decode.report) and logs the
+same numbers, the table and the figures to MLflow.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from tqdm import tqdm
+
+from data_prep import shards
+from pipeline.config import Config
+from pipeline.decode.evaluation import resolve_device
+from pipeline.decode.report import Report, first_samples, run_report, sweeps_to_run
+from stages.common import parse_args
+
+
+def _log_run(cfg: Config, report: Report, seconds: float) -> None:
+    import mlflow
+
+    from pipeline.tracking import start_run
+
+    metrics = {f"{method}/{m}": v for method, per in report.summary.items() if isinstance(per, dict)
+               for m, v in per.items()}
+    metrics.update({k: v for k, v in report.summary.items() if not isinstance(v, dict)})
+    with start_run(cfg, "evaluate", tags={"checkpoint": cfg.eval.checkpoint, "data": cfg.data.out}):
+        mlflow.log_metrics({**metrics, "seconds": seconds})
+        for name, rows in report.sweeps.items():
+            series, step = ("s_draft", "k_edit") if name == "draft_edit" else ("nms_radius_m", "n_goals")
+            for r in rows:
+                mlflow.log_metric(f"sweep_{name}/{series}_{r[series]:g}/pdms", r["pdms"], step=int(r[step]))
+        for path in report.files:
+            folder = path.parent.relative_to(cfg.eval.out).as_posix()
+            mlflow.log_artifact(str(path), artifact_path=None if folder == "." else folder)
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse_args(argv)
+    try:
+        sweeps_to_run(cfg.eval)
+        device = resolve_device(cfg.eval.device)
+    except (ValueError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    from pipeline.training.checkpoint import load_planner
+
+    planner, _ = load_planner(cfg.eval.checkpoint, map_location=device)
+    planner = planner.to(device).eval()
+    available = shards.read_manifest(cfg.data.out)["splits"]["test"]["samples"]
+    total = min(available, cfg.eval.max_samples or available)
+    start = time.perf_counter()
+    with tqdm(total=total, desc="evaluate", unit="scene", file=sys.stderr) as bar:
+        report = run_report(planner, first_samples(lambda: shards.read_samples(cfg.data.out, "test")), cfg,
+                            bar.update)
+    seconds = time.perf_counter() - start
+    print(report.table, end="")
+    print(f"{report.summary['samples']} test samples in {seconds:.0f} s -> {cfg.eval.out}", file=sys.stderr)
+    _log_run(cfg, report, seconds)
+
+
+if __name__ == "__main__":
+    main()
