@@ -106,6 +106,9 @@ train:
 pdms:
   processes: 1
   scene_cache_size: 64
+baselines:
+  out: outputs/baselines
+  max_samples: 0
 decode:
   n_goals: 1
   top_k: 256
@@ -144,6 +147,15 @@ rl:
   steps: 30
   scenes_per_step: 8
   lr: 1.0e-05
+  weight_decay: 0.0
+  grad_clip: 1.0
+  seed: 0
+  shuffle_buffer: 256
+  checkpoint_every: 10
+  resume: ''
+  eval_samples: 32
+  device: auto
+  torch_threads: 0
   reward_workers: 2
   reward_worker_cpus: 1.0
   reward_chunk_scenes: 1

@@ -150,6 +150,12 @@ class PDMSConfig:
 
 
 @dataclass
+class BaselinesConfig:
+    out: str = "outputs/baselines"
+    max_samples: int = 0  # 0 = the whole test split
+
+
+@dataclass
 class DecodeConfig:
     n_goals: int = 1  # goals kept after NMS (1: the single-trajectory mode, the most confident goal)
     top_k: int = 256  # candidate pool: the top_k most probable goal cells (0.25 m bins: 256 cover ~16 m^2)
@@ -180,15 +186,24 @@ class EvalConfig:
 
 @dataclass
 class RLConfig:
-    n_goals: int = 3
-    drafts_per_goal: int = 2
+    n_goals: int = 3  # N_g goals per scene (top-k + NMS with decode.top_k, decode.nms_radius_m), sampled
+    drafts_per_goal: int = 2  # I sampled drafts per goal: G = n_goals * drafts_per_goal rollouts per scene
     clip_eps: float = 0.2
-    lambda_kl: float = 0.01
+    lambda_kl: float = 0.01  # weight of the k3 KL estimate against the frozen reference (the SFT checkpoint)
     credit_edit: bool = True  # False: drafting-only credit (the ablation)
-    inner_steps: int = 2
-    steps: int = 30
+    inner_steps: int = 2  # optimisation epochs over each batch of rollouts (the first one at ratio 1)
+    steps: int = 30  # RL steps: rollouts of scenes_per_step train scenes, then inner_steps updates
     scenes_per_step: int = 8
-    lr: float = 1.0e-5
+    lr: float = 1.0e-5  # AdamW, constant
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0  # gradient-norm clip; 0 = off
+    seed: int = 0  # scene order and rollout sampling are functions of (seed, step): resumes are exact
+    shuffle_buffer: int = 256
+    checkpoint_every: int = 10  # steps between writes of out/last.ckpt (and always at the end)
+    resume: str = ""  # "last" (out/last.ckpt) or a checkpoint path: continue that run
+    eval_samples: int = 32  # first test samples scored (greedy, eval.best_of goals) before and after; 0 = all
+    device: str = "auto"  # auto (cuda when available) | cpu | cuda | cuda:N
+    torch_threads: int = 0  # trainer's CPU threads; 0 = the CPUs the reward workers leave free (at least 1)
     reward_workers: int = 2
     reward_worker_cpus: float = 1.0  # Ray CPUs each reward actor reserves
     reward_chunk_scenes: int = 1  # scenes (each with its G candidates) per actor call
@@ -214,6 +229,7 @@ class Config:
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     pdms: PDMSConfig = field(default_factory=PDMSConfig)
+    baselines: BaselinesConfig = field(default_factory=BaselinesConfig)
     decode: DecodeConfig = field(default_factory=DecodeConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     rl: RLConfig = field(default_factory=RLConfig)

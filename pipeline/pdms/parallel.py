@@ -10,7 +10,7 @@ from __future__ import annotations
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -27,9 +27,13 @@ def _start_worker(cfg: PDMSConfig) -> None:
     _worker_scorer = Scorer(cfg)
 
 
-def _score_chunk(items: list[Item]) -> list[dict[str, np.ndarray]]:
+def _score_items(scorer: Scorer, items: list[Item]) -> list[dict[str, np.ndarray]]:
+    return scorer.score_batch(items)
+
+
+def _run_chunk(fn: Callable[[Scorer, list], list], items: list) -> list:
     assert _worker_scorer is not None, "ScoringPool worker started without a Scorer"
-    return _worker_scorer.score_batch(items)
+    return fn(_worker_scorer, items)
 
 
 class ScoringPool:
@@ -45,10 +49,16 @@ class ScoringPool:
 
     def score_many(self, items: Sequence[Item], chunks_per_process: int = 4) -> list[dict[str, np.ndarray]]:
         light = [(replace(sample, cameras=None), trajectories) for sample, trajectories in items]
-        n_chunks = max(1, min(len(light), self.processes * chunks_per_process))
-        bounds = np.linspace(0, len(light), n_chunks + 1).round().astype(int)
-        jobs = [light[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
-        return [r for chunk in self._pool.map(_score_chunk, jobs) for r in chunk]
+        return self.map_chunks(_score_items, light, chunks_per_process)
+
+    def map_chunks(self, fn: Callable[[Scorer, list], list], items: Sequence, chunks_per_process: int = 4) -> list:
+        """`fn(scorer, chunk) -> list` over contiguous chunks of items in the workers, results in order. `fn`
+        must be a module-level function (it is pickled); items should carry no camera images."""
+        items = list(items)
+        n_chunks = max(1, min(len(items), self.processes * chunks_per_process))
+        bounds = np.linspace(0, len(items), n_chunks + 1).round().astype(int)
+        jobs = [items[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        return [r for chunk in self._pool.map(_run_chunk, [fn] * len(jobs), jobs) for r in chunk]
 
     def close(self) -> None:
         self._pool.shutdown()

@@ -1,0 +1,61 @@
+"""The LightningDataModule over a prepared folder's webdataset shards: train batches (endless, shuffled, resumed
+at the trainer's global step) and test-split batches for validation.
+
+Shards are the unit of work: data_prep.stream splits them by node (rank) and then by DataLoader worker, so the
+train split needs at least ranks x workers shards.
+"""
+
+from __future__ import annotations
+
+import math
+
+import lightning.pytorch as L
+from torch.utils.data import DataLoader
+
+from data_prep.errors import DataError
+from data_prep.shards import MANIFEST, join_location
+from data_prep.stream import shard_urls
+from pipeline.config import Config, ConfigError
+from pipeline.training.batches import DropSkips, SplitBatches, TrainBatches, unbatched
+
+
+class SFTDataModule(L.LightningDataModule):
+    def __init__(self, cfg: Config, location: str | None = None, val_split: str = "test"):
+        super().__init__()
+        self.cfg, self.location, self.val_split = cfg, location or cfg.data.out, val_split
+        self._val_shards = 0
+
+    def _world(self) -> int:
+        return self.trainer.world_size if self.trainer is not None else 1
+
+    def setup(self, stage: str) -> None:
+        workers, world = self.cfg.train.num_workers, self._world()
+        if workers < 0:
+            raise ConfigError(f"train.num_workers: expected >= 0, got {workers}")
+        if stage == "fit":
+            train, _ = shard_urls(self.location, "train")
+            need = world * max(1, workers)
+            if len(train) < need:
+                raise ConfigError(
+                    f"{self.location}: the train split has {len(train)} shard(s); {world} rank(s) x "
+                    f"{max(1, workers)} loader worker(s) need at least {need} (lower train.num_workers, or "
+                    "prepare smaller shards with data.samples_per_shard)")
+        val, _ = shard_urls(self.location, self.val_split)
+        if not val:
+            raise DataError(join_location(self.location, MANIFEST), f"splits.{self.val_split}",
+                            "at least one shard: the final validation reads it", reason="empty_split")
+        self._val_shards = len(val)
+
+    def train_dataloader(self) -> DropSkips:
+        # The trainer has restored a checkpoint's global step by now: the stream continues from there.
+        start = self.trainer.global_step if self.trainer is not None else 0
+        workers = self.cfg.train.num_workers
+        dataset = TrainBatches(self.cfg, self.location, start_step=start)
+        return DropSkips(DataLoader(dataset, batch_size=None, num_workers=workers, collate_fn=unbatched,
+                                    prefetch_factor=2 if workers else None))
+
+    def val_dataloader(self) -> DataLoader:
+        dataset = SplitBatches(self.cfg, self.location, self.val_split, self.cfg.train.batch_size)
+        # more workers than this rank's shards would only sit idle
+        workers = min(self.cfg.train.num_workers, math.ceil(self._val_shards / self._world()))
+        return DataLoader(dataset, batch_size=None, num_workers=workers, collate_fn=unbatched)

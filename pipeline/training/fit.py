@@ -1,0 +1,154 @@
+"""The SFT run: train the planner on a prepared folder, validate on its test split, write the results.
+
+    result = train_sft(load_config([...]))     # -> out/last.ckpt, out/metrics.json, out/loss_curve.csv
+
+`train.resume` ("last" or a checkpoint path) continues a run: weights, optimizer, schedule, step, the data
+stream's position and the loss curve come from the checkpoint, so N steps + resume + N steps give the weights
+of 2N uninterrupted steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import lightning.pytorch as L
+import torch
+from lightning.pytorch.utilities import rank_zero_warn
+
+from data_prep.shards import read_manifest
+from pipeline.config import Config, ConfigError, TrainConfig, flat_params, to_dict
+from pipeline.io import atomic_write_json
+from pipeline.training.callbacks import LossCurve, RunRecord, StepCheckpoints
+from pipeline.training.checkpoint import checkpoint_config, read_checkpoint, RUN_INFO
+from pipeline.training.datamodule import SFTDataModule
+from pipeline.training.module import PlannerModule
+
+METRICS = "metrics.json"
+LOSS_CURVE = "loss_curve.csv"
+LAST = "last.ckpt"
+# Settings that, when changed, make a resumed run a different run (data order, objective, optimisation).
+_SAME_RUN = ("data", "tokens", "model", "loss", "train.batch_size", "train.lr", "train.weight_decay",
+             "train.warmup_steps", "train.min_lr_ratio", "train.max_steps", "train.seed", "train.shuffle_buffer",
+             "train.num_workers", "train.gradient_clip_val", "train.precision")
+
+
+@dataclass(frozen=True)
+class SFTResult:
+    checkpoint: Path  # out/last.ckpt
+    metrics: dict  # as written to out/metrics.json
+    steps: int
+
+
+def check_train_config(t: TrainConfig) -> None:
+    positive = {"max_steps": t.max_steps, "batch_size": t.batch_size, "lr": t.lr, "log_every": t.log_every,
+                "num_nodes": t.num_nodes}
+    for name, value in positive.items():
+        if not value > 0:
+            raise ConfigError(f"train.{name}: expected a positive value, got {value}")
+    for name in ("warmup_steps", "checkpoint_every", "val_every", "val_batches", "num_workers", "weight_decay",
+                 "gradient_clip_val", "shuffle_buffer"):
+        if getattr(t, name) < 0:
+            raise ConfigError(f"train.{name}: expected >= 0, got {getattr(t, name)}")
+    if not 0.0 <= t.min_lr_ratio <= 1.0:
+        raise ConfigError(f"train.min_lr_ratio: expected a fraction in [0, 1], got {t.min_lr_ratio}")
+
+
+def resume_path(cfg: Config) -> Path | None:
+    resume = cfg.train.resume
+    if not resume:
+        return None
+    path = Path(cfg.train.out) / LAST if resume == "last" else Path(resume)
+    if not path.is_file():
+        raise ConfigError(f"train.resume={resume!r}: no checkpoint at {path}")
+    return path
+
+
+def _check_resume(cfg: Config, path: Path, content_hash: str) -> dict:
+    """The checkpoint's run record, after checking that it trained on the same data; warns about settings that
+    differ from the checkpoint's."""
+    ckpt = read_checkpoint(path)
+    info = dict(ckpt.get(RUN_INFO) or {})
+    was = info.get("data", {}).get("content_hash")
+    if was != content_hash:
+        raise ConfigError(f"train.resume: {path} was trained on data with content hash {was}, "
+                          f"{cfg.data.out} now has {content_hash}")
+    before, now = flat_params(checkpoint_config(ckpt, str(path))), flat_params(cfg)
+    changed = sorted(k for k in now if k.startswith(_SAME_RUN) and before.get(k) != now[k])
+    if changed:
+        rank_zero_warn(f"resuming {path} with settings that differ from its own: "
+                       + ", ".join(f"{k}: {before.get(k)!r} -> {now[k]!r}" for k in changed)
+                       + " (the run continues, but it is not the run the checkpoint started)")
+    return info
+
+
+def _clear_previous(out: Path) -> None:
+    """A fresh run replaces the step checkpoints of an earlier run in the same folder."""
+    for old in (out / "checkpoints").glob("step-*.ckpt"):
+        old.unlink()
+
+
+def make_trainer(cfg: Config, callbacks: Sequence[L.Callback], logger) -> L.Trainer:
+    t = cfg.train
+    periodic = t.val_every > 0
+    return L.Trainer(
+        accelerator=t.accelerator, devices=t.devices, num_nodes=t.num_nodes, strategy=t.strategy,
+        precision=t.precision, gradient_clip_val=t.gradient_clip_val or None, max_steps=t.max_steps, max_epochs=-1,
+        logger=logger if logger is not None else False, callbacks=list(callbacks), enable_checkpointing=False,
+        log_every_n_steps=t.log_every, val_check_interval=t.val_every if periodic else None,
+        check_val_every_n_epoch=None if periodic else 1, limit_val_batches=(t.val_batches or 1.0) if periodic else 0,
+        num_sanity_val_steps=0, use_distributed_sampler=False, default_root_dir=t.out,
+    )
+
+
+def _finite(values: dict) -> dict:
+    return {k: float(v) for k, v in values.items() if math.isfinite(float(v))}
+
+
+def train_sft(cfg: Config, *, tracking: bool = True, callbacks: Sequence[L.Callback] = ()) -> SFTResult:
+    """Train (or resume), validate on the test split, write out/metrics.json and out/loss_curve.csv. With
+    `tracking`, everything goes to MLflow too. `callbacks` are added after the run's own."""
+    check_train_config(cfg.train)
+    out = Path(cfg.train.out)
+    manifest = read_manifest(cfg.data.out)
+    data = {"location": cfg.data.out, "content_hash": manifest["content_hash"]}
+    resume = resume_path(cfg)
+    info = _check_resume(cfg, resume, data["content_hash"]) if resume else {}
+    if resume is None:
+        _clear_previous(out)
+    if torch.cuda.is_available():
+        torch.set_float32_matmul_precision("high")  # TF32 matmuls on tensor cores
+
+    torch.manual_seed(cfg.train.seed)  # the initial weights (a resumed run overwrites them)
+    module = PlannerModule(to_dict(cfg))
+    datamodule = SFTDataModule(cfg)
+    curve = LossCurve(out / LOSS_CURVE, [n for n in ("dlm", "sap", "field") if getattr(cfg.loss, f"use_{n}")]
+                      + ["total"])
+    own: list[L.Callback] = [curve, StepCheckpoints(out, cfg.train.checkpoint_every), RunRecord(data)]
+    logger = None
+    if tracking:
+        from pipeline.training.mlflow_run import MLflowParams, sft_logger
+
+        logger = sft_logger(cfg, info.get("mlflow_run_id"))
+        own.append(MLflowParams(cfg, data["content_hash"], out / LAST))
+    trainer = make_trainer(cfg, [*own, *callbacks], logger)
+    trainer.fit(module, datamodule=datamodule, ckpt_path=resume, weights_only=True)
+
+    trainer.limit_val_batches = 1.0  # the final validation reads the whole test split
+    test = trainer.validate(module, datamodule=datamodule, verbose=False)[0]
+    t = cfg.train
+    metrics = {
+        "test": _finite({k.removeprefix("val/"): v for k, v in test.items()}),
+        "train": {"steps": trainer.global_step, "samples": trainer.global_step * t.batch_size * trainer.world_size,
+                  "last": dict(zip(["step", *curve.terms], curve.rows[-1])) if curve.rows else {}},
+        "data": data,
+    }
+    if trainer.is_global_zero:
+        atomic_write_json(out / METRICS, metrics)
+        if logger is not None:
+            from pipeline.training.mlflow_run import log_outputs
+
+            log_outputs(logger, out / METRICS, out / LOSS_CURVE)
+    return SFTResult(out / LAST, metrics, trainer.global_step)

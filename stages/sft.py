@@ -1,0 +1,34 @@
+"""Stage `sft`: supervised training (L_DLM + L_SAP + L_field) of the planner on the `prepare` shards in
+`data.out`, then validation on their test split.
+
+    python -m stages.sft [key=value ...]          # e.g. train.max_steps=2000 train.resume=last
+
+Writes `train.out`/last.ckpt (and checkpoints/step-NNNNNN.ckpt every train.checkpoint_every steps),
+metrics.json and loss_curve.csv; logs params, per-step losses, the learning rate, the checkpoint path and the
+data's content hash to MLflow.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from data_prep.errors import DataError
+from pipeline.config import ConfigError
+from pipeline.training.fit import train_sft
+from stages.common import parse_args
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse_args(argv)
+    try:
+        result = train_sft(cfg)
+    except (DataError, ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+    test = result.metrics["test"]
+    shown = ", ".join(f"{k} {test[k]:.4g}" for k in ("total", "token_acc", "ade_m", "fde_m") if k in test)
+    print(f"{result.checkpoint}: {result.steps} steps; test split: {shown}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""The evaluation of decoded plans: baselines scored like the planner, best-of-N, sweeps that agree with the main
+evaluation, the report files and the figures."""
+
+import csv
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from pipeline.config import Config, DecodeConfig, EvalConfig, ModelConfig, TokenConfig
+from pipeline.decode.evaluation import BASELINES, METRICS, evaluate, markdown_table, sweep_draft_edit, sweep_goals
+from pipeline.decode.report import SWEEP_FILES, first_samples, run_report
+from pipeline.model.planner import Planner
+from pipeline.model.spec import resolve_spec
+from pipeline.pdms import Scorer, constant_velocity_trajectory
+from pipeline.pdms.synthetic import ObjectSpec, busy_road, straight_road
+from pipeline.tokens import TrajectoryTokenizer
+from pipeline.viz import bev, box_corners, view_extent
+
+SMALL_MODEL = ModelConfig(
+    size="custom", d_model=32, n_layers=2, n_heads=4, ffn_hidden=64, action_ffn_hidden=16, vit_d_model=16,
+    vit_layers=1, vit_heads=2, vit_ffn_hidden=32, patch_size=8, camera_pool=2, image_height=16, image_width=32,
+    instruction_tokens=6,
+)
+TOKENS = TokenConfig(x_min=-6.0, x_max=60.0, y_min=-8.0, y_max=8.0, resolution=0.5)
+
+
+def small_planner() -> Planner:
+    torch.manual_seed(0)
+    return Planner(resolve_spec(SMALL_MODEL), TrajectoryTokenizer(TOKENS)).eval()
+
+
+def scenes(n: int) -> list:
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        s = busy_road(i, n_objects=12) if i % 2 else straight_road(8.0, (ObjectSpec(30.0, 0.0, vx=4.0),), lanes=2)
+        s = replace(s, cameras=rng.integers(0, 256, (2, 3, 16, 32, 3), dtype=np.uint8),
+                    meta={**s.meta, "log": f"{s.meta['log']}_{i}"})
+        out.append(s)
+    return out
+
+
+def config(tmp_path, **eval_changes) -> Config:
+    cfg = OmegaConf.structured(Config)
+    cfg.decode = DecodeConfig(n_goals=1, top_k=64, nms_radius_m=1.2, s_draft=3, k_edit=2, edit_threshold=0.9)
+    cfg.eval = EvalConfig(out=str(tmp_path / "evaluate"), batch_size=3, best_of=3, figures=2, sweep_steps=3,
+                          sweep_radii=[0.0, 1.2], **eval_changes)
+    return cfg
+
+
+def test_evaluation_scores_baselines_like_the_scorer_and_best_of_n_bounds_single(tmp_path):
+    cfg, samples = config(tmp_path), scenes(5)
+    result = evaluate(small_planner(), samples, cfg)
+    assert result.keys == [s.key for s in samples]
+    scorer = Scorer()
+    for i, s in enumerate(samples):
+        plans = np.stack([s.expert, constant_velocity_trajectory(s), scorer.pdm_closed_trajectory(s)])
+        direct = scorer.score(s, plans)
+        for j, name in enumerate(BASELINES):
+            for m in METRICS:
+                assert result.scores[name][m][i] == pytest.approx(direct[m][j])
+    best = np.array(result.scores["best_of_3"]["pdms"])
+    assert (best >= np.array(result.scores["autoedit"]["pdms"]) - 1e-12).all()  # goal 0 is a candidate
+    summary = result.summary()
+    assert summary["samples"] == 5 and 1 <= summary["goals_valid_mean"] <= 3
+    for method in result.methods:
+        assert summary[method]["pdms"] == pytest.approx(100 * np.mean(result.scores[method]["pdms"]))
+        assert all(0.0 <= summary[method][m] <= 100.0 for m in METRICS)
+    table = markdown_table(summary, "SFT", 3)
+    assert table.count("\n") == 2 + len(result.methods)
+    assert f"| Human log | {summary['human']['nc']:.1f} |" in table
+    assert "| SFT + AutoEdit, best-of-3 (oracle) |" in table
+    assert 1 <= len(result.goal_figures) <= 2 and 1 <= len(result.edit_figures) <= 2
+    assert all(f.sample.cameras is None for f in result.goal_figures)
+
+
+def test_sweeps_agree_with_the_main_evaluation(tmp_path):
+    cfg, samples, planner = config(tmp_path), scenes(4), small_planner()
+    result = evaluate(planner, samples, cfg)
+    summary = result.summary()
+    rows = sweep_draft_edit(planner, samples, cfg, max_steps=3)
+    assert [(r["s_draft"], r["k_edit"]) for r in rows] == [(s, k) for s in (1, 2, 3) for k in range(4)]
+    at_default = next(r for r in rows if (r["s_draft"], r["k_edit"]) == (3, 2))
+    drafted = next(r for r in rows if (r["s_draft"], r["k_edit"]) == (3, 0))
+    assert at_default["pdms"] == pytest.approx(summary["autoedit"]["pdms"])
+    assert drafted["pdms"] == pytest.approx(summary["draft"]["pdms"])
+    goal_rows = sweep_goals(planner, samples, cfg, radii=[0.0, 1.2], max_goals=3)
+    by_key = {(r["nms_radius_m"], r["n_goals"]): r for r in goal_rows}
+    assert set(by_key) == {(r, n) for r in (0.0, 1.2) for n in (1, 2, 3)}
+    assert by_key[(1.2, 3)]["pdms"] == pytest.approx(summary["best_of_3"]["pdms"])
+    assert by_key[(1.2, 1)]["pdms"] == pytest.approx(summary["autoedit"]["pdms"])
+    for r in (0.0, 1.2):  # more proposals can only help the oracle
+        assert by_key[(r, 1)]["pdms"] <= by_key[(r, 2)]["pdms"] + 1e-9 <= by_key[(r, 3)]["pdms"] + 2e-9
+    assert by_key[(0.0, 3)]["goals_valid"] == 3  # without suppression every candidate survives
+
+
+def test_report_writes_metrics_table_figures_and_sweeps(tmp_path):
+    cfg, samples = config(tmp_path), scenes(3)
+    report = run_report(small_planner(), first_samples(lambda: iter(samples)), cfg)
+    out = tmp_path / "evaluate"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics == pytest.approx(report.summary)
+    assert (out / "table.md").read_text() == report.table
+    for name in ("figures/goals.png", "figures/autoedit.png", *SWEEP_FILES["draft_edit"], *SWEEP_FILES["goals"]):
+        assert (out / name).stat().st_size > 0 and (out / name) in report.files
+    assert (out / "figures/goals.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with open(out / "sweeps/draft_edit.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 3 * 4 and float(rows[0]["samples"]) == 3
+    # a run without sweeps leaves no stale sweep files behind
+    run_report(small_planner(), first_samples(lambda: iter(samples)), config(tmp_path, sweep="none", max_samples=1))
+    assert not any((out / p).exists() for files in SWEEP_FILES.values() for p in files)
+    assert json.loads((out / "metrics.json").read_text())["samples"] == 1
+
+
+def test_report_rejects_bad_sweep_settings_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match="eval.sweep"):
+        run_report(small_planner(), first_samples(lambda: iter([])), config(tmp_path, sweep="everything"))
+    with pytest.raises(ValueError, match="eval.sweep_steps"):
+        run_report(small_planner(), first_samples(lambda: iter([])), config(tmp_path, sweep_steps=15))
+
+
+def test_bev_geometry_hand_cases():
+    assert bev(np.array([3.0, 1.0])).tolist() == [-1.0, 3.0]  # forward is up, left is left
+    corners = box_corners(1.0, 2.0, np.pi / 2, 4.0, 2.0)  # facing +y: length along y
+    assert np.allclose(sorted(map(tuple, corners.round(9))), sorted([(0, 4), (2, 4), (2, 0), (0, 0)]))
+    lo_x, hi_x, lo_y, hi_y = view_extent([np.array([[50.0, -20.0], [10.0, 5.0]])])
+    assert lo_x <= -10 and hi_x >= 60 and lo_y <= -28 and hi_y >= 13

@@ -1,0 +1,305 @@
+"""SFT training: exact resume, the resumable data stream, checkpoints, validation metrics, MLflow, the stage."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from data_prep import shards
+from pipeline.config import ConfigError, load_config, to_dict
+from pipeline.model.inputs import inputs_from_samples
+from pipeline.scene import Agents, MapData, MapPolygon, Sample
+from pipeline.tokens import ACTION_TOKENS
+
+pytest.importorskip("lightning")
+import lightning.pytorch as L  # noqa: E402
+
+from pipeline.training import SFTDataModule, TrainBatches, load_planner, train_sft  # noqa: E402
+from pipeline.training.batches import DropSkips, unbatched  # noqa: E402
+from pipeline.training.checkpoint import read_checkpoint, run_info  # noqa: E402
+from pipeline.training.schedule import warmup_cosine  # noqa: E402
+
+# A planner and token grid far below `tiny`, so that a few steps take well under a second.
+SMALL = [
+    "model.size=custom", "model.d_model=32", "model.n_layers=2", "model.n_heads=4", "model.ffn_hidden=64",
+    "model.action_ffn_hidden=16", "model.vit_d_model=16", "model.vit_layers=1", "model.vit_heads=2",
+    "model.vit_ffn_hidden=32", "model.patch_size=8", "model.camera_pool=2", "model.image_height=16",
+    "model.image_width=32", "model.instruction_tokens=6",
+    "tokens.x_min=-4.0", "tokens.x_max=36.0", "tokens.y_min=-10.0", "tokens.y_max=10.0", "tokens.resolution=0.5",
+]
+TRAIN, TEST, PER_SHARD = 12, 6, 4  # 3 train shards, 2 test shards
+
+
+def make_sample(i: int, split: str) -> Sample:
+    rng = np.random.default_rng(i)
+    speed, curve = 2.0 + 0.5 * (i % 7), 0.02 * ((i % 5) - 2)
+    t = 0.5 * np.arange(1, 9)
+    heading = curve * speed * t
+    xy = np.stack([speed * t, 0.5 * curve * (speed * t) ** 2], 1)
+    road = np.array([[-50, -4], [100, -4], [100, 4], [-50, 4]], np.float32)
+    return Sample(
+        ego_history=np.c_[np.zeros((4, 3)), np.full((4, 1), speed), np.zeros((4, 3))].astype(np.float32),
+        command=1, instruction="keep lane" if i % 2 else "turn left at the intersection",
+        expert=np.c_[xy, heading].astype(np.float32), agents=Agents.empty(),
+        map=MapData([MapPolygon("r", "ROADBLOCK", road)], [], np.zeros((0, 2), np.float32), []),
+        cameras=rng.integers(0, 256, (2, 3, 16, 32, 3), dtype=np.uint8),
+        meta={"source": "test", "log": f"log{i // 3}", "ego_id": str(i), "t0": float(i), "split": split},
+    )
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    directory = tmp_path_factory.mktemp("shards")
+    with shards.DatasetWriter(directory, PER_SHARD) as writer:
+        for i in range(TRAIN + TEST):
+            writer.write(shards.encode_sample(make_sample(i, "train" if i < TRAIN else "test")))
+        writer.finish({"data": "test"}, {})
+    return directory
+
+
+def config(data_dir: Path, out: Path, *overrides: str):
+    base = [f"data.out={data_dir}", f"train.out={out}", "train.max_steps=8", "train.batch_size=4",
+            "train.checkpoint_every=4", "train.warmup_steps=2", "train.num_workers=0", "train.shuffle_buffer=8",
+            "train.accelerator=cpu", "train.devices=1"]
+    return load_config([*SMALL, *base, *overrides], path=None)
+
+
+def weights(path: Path) -> dict[str, torch.Tensor]:
+    return read_checkpoint(path)["state_dict"]
+
+
+def curve(path: Path) -> list[dict[str, str]]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+class StopAfter(L.Callback):
+    """Ends training after `step` steps, as a preemption would (then the run's last.ckpt is at that step)."""
+
+    def __init__(self, step: int):
+        self.step = step
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        if trainer.global_step == self.step:
+            trainer.should_stop = True
+
+
+# --- resume ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def straight_run(data_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("straight")
+    return out, train_sft(config(data_dir, out), tracking=False)
+
+
+def test_resume_gives_the_weights_of_the_uninterrupted_run(data_dir, straight_run, tmp_path):
+    """8 steps (3 samples-per-epoch boundaries crossed) == 3 steps, stop, resume, 5 steps; and == resuming the
+    uninterrupted run's own step-4 checkpoint."""
+    out, result = straight_run
+    assert result.steps == 8
+    want = weights(out / "last.ckpt")
+
+    stopped = tmp_path / "stopped"
+    assert train_sft(config(data_dir, stopped), tracking=False, callbacks=[StopAfter(3)]).steps == 3
+    assert read_checkpoint(stopped / "last.ckpt")["global_step"] == 3
+    resumed = train_sft(config(data_dir, stopped, "train.resume=last"), tracking=False)
+    assert resumed.steps == 8
+    got = weights(stopped / "last.ckpt")
+    assert want.keys() == got.keys()
+    for name in want:
+        assert torch.equal(want[name], got[name]), name
+    assert curve(stopped / "loss_curve.csv") == curve(out / "loss_curve.csv")
+    assert resumed.metrics["test"] == result.metrics["test"]
+
+    from_step = tmp_path / "from_step4"
+    again = train_sft(config(data_dir, from_step, f"train.resume={out / 'checkpoints' / 'step-000004.ckpt'}"),
+                      tracking=False)
+    assert again.steps == 8
+    assert all(torch.equal(want[n], t) for n, t in weights(from_step / "last.ckpt").items())
+
+
+def test_checkpoints_every_n_steps_and_at_the_end(data_dir, straight_run, tmp_path):
+    out, _ = straight_run
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step-000004.ckpt", "step-000008.ckpt"]
+    assert all(torch.equal(a, b) for a, b in zip(weights(out / "last.ckpt").values(),
+                                                 weights(out / "checkpoints" / "step-000008.ckpt").values()))
+    odd = train_sft(config(data_dir, tmp_path, "train.max_steps=6"), tracking=False)
+    assert read_checkpoint(odd.checkpoint)["global_step"] == 6  # the end, between two periodic saves
+    assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["step-000004.ckpt"]
+    info = run_info(odd.checkpoint)
+    assert info["data"]["content_hash"] == shards.read_manifest(data_dir)["content_hash"]
+
+
+def test_loss_curve_holds_every_step_and_the_weighted_total(straight_run):
+    out, result = straight_run
+    rows = curve(out / "loss_curve.csv")
+    assert [int(r["step"]) for r in rows] == list(range(1, 9))
+    assert list(rows[0]) == ["step", "dlm", "sap", "field", "total"]
+    for r in rows:  # the defaults: lambda_sap 0.5, lambda_field 0.1
+        total = float(r["dlm"]) + 0.5 * float(r["sap"]) + 0.1 * float(r["field"])
+        assert float(r["total"]) == pytest.approx(total, rel=1e-4)
+    assert result.metrics["train"]["last"]["total"] == pytest.approx(float(rows[-1]["total"]), rel=1e-5)
+
+
+def test_dlm_only_run_has_only_its_terms(data_dir, tmp_path):
+    result = train_sft(config(data_dir, tmp_path, "loss.use_sap=false", "loss.use_field=false",
+                              "train.max_steps=2"), tracking=False)
+    assert list(curve(tmp_path / "loss_curve.csv")[0]) == ["step", "dlm", "total"]
+    assert {"dlm", "dlm_acc", "token_acc"} <= set(result.metrics["test"])
+    assert not {"sap", "field", "sap_acc"} & set(result.metrics["test"])
+
+
+def test_resume_refuses_other_data(data_dir, straight_run, tmp_path):
+    out, _ = straight_run
+    other = tmp_path / "other"
+    with shards.DatasetWriter(other, PER_SHARD) as writer:
+        for i in range(TRAIN + TEST):
+            writer.write(shards.encode_sample(make_sample(100 + i, "train" if i < TRAIN else "test")))
+        writer.finish({"data": "other"}, {})
+    with pytest.raises(ConfigError, match="content hash"):
+        train_sft(config(other, tmp_path / "o", f"train.resume={out / 'last.ckpt'}"), tracking=False)
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        train_sft(config(data_dir, tmp_path / "none", "train.resume=last"), tracking=False)
+
+
+# --- the data stream ---------------------------------------------------------------------------------------
+
+
+def _keys(batches, n: int) -> list[tuple[str, ...]]:
+    out = []
+    for b in batches:
+        out.append(b.keys)
+        if len(out) == n:
+            return out
+    raise AssertionError("stream ended")
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_train_stream_resumes_at_any_step(data_dir, tmp_path, workers):
+    cfg = config(data_dir, tmp_path, f"train.num_workers={workers}", "loss.use_field=false")
+
+    def loader(start: int):
+        return DropSkips(torch.utils.data.DataLoader(TrainBatches(cfg, str(data_dir), start), batch_size=None,
+                                                     num_workers=workers, collate_fn=unbatched))
+
+    full = _keys(loader(0), 9)
+    seen = [k for b in full for k in b]
+    assert all(len(b) == 4 for b in full)
+    # every epoch (12 samples = 3 batches) holds each train sample once, in a new order
+    epochs = [sorted(seen[i:i + TRAIN]) for i in range(0, 3 * TRAIN, TRAIN)]
+    assert epochs[0] == epochs[1] == epochs[2] and len(set(epochs[0])) == TRAIN
+    assert seen[:TRAIN] != seen[TRAIN:2 * TRAIN]
+    for start in (1, 3, 5):
+        assert _keys(loader(start), 9 - start) == full[start:]
+
+
+def test_too_few_shards_for_the_workers_is_a_config_error(data_dir, tmp_path):
+    with pytest.raises(ConfigError, match="3 shard.*need at least 4"):
+        train_sft(config(data_dir, tmp_path, "train.num_workers=4"), tracking=False)
+
+
+# --- checkpoints and validation ------------------------------------------------------------------------------
+
+
+def test_load_planner_returns_the_trained_weights_and_config(data_dir, straight_run):
+    out, _ = straight_run
+    planner, cfg = load_planner(out / "last.ckpt")
+    assert to_dict(cfg) == to_dict(config(data_dir, out))
+    assert not planner.training
+    state = weights(out / "last.ckpt")
+    assert all(torch.equal(state[f"model.{k}"], v) for k, v in planner.state_dict().items())
+
+
+def test_load_planner_refuses_other_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+        load_planner(tmp_path / "missing.ckpt")
+    torch.save({"state_dict": {}}, tmp_path / "plain.ckpt")
+    with pytest.raises(ValueError, match="hyper_parameters.config"):
+        load_planner(tmp_path / "plain.ckpt")
+
+
+def test_validation_metrics_match_a_direct_pass_over_the_test_split(data_dir, straight_run):
+    """token_acc / ADE / FDE of metrics.json, recomputed sample by sample from the checkpoint."""
+    out, result = straight_run
+    planner, cfg = load_planner(out / "last.ckpt")
+    tok = planner.tokenizer
+    samples = list(shards.read_samples(data_dir, "test"))
+    inputs = inputs_from_samples(samples, planner.spec)
+    masked = torch.full((len(samples), ACTION_TOKENS), tok.mask_id)
+    with torch.no_grad():
+        predicted = planner(inputs, masked).argmax(-1)
+    expert = torch.from_numpy(np.stack([s.expert[:, :2] for s in samples]))
+    acc = (predicted == tok.tokenize(expert).tokens).float().mean()
+    err = torch.linalg.vector_norm(tok.detokenize(predicted) - expert, dim=-1)
+    on_disk = json.loads((out / "metrics.json").read_text())
+    assert on_disk == json.loads(json.dumps(result.metrics))
+    test = on_disk["test"]
+    assert test["token_acc"] == pytest.approx(float(acc), abs=1e-6)
+    assert test["ade_m"] == pytest.approx(float(err.mean()), rel=1e-5)
+    assert test["fde_m"] == pytest.approx(float(err[:, -1].mean()), rel=1e-5)
+    assert {"total", "dlm", "sap", "field", "dlm_acc", "sap_acc"} <= set(test)
+    assert on_disk["train"]["samples"] == 8 * 4
+
+
+def test_datamodule_splits_batches_the_test_split_in_order(data_dir, tmp_path):
+    dm = SFTDataModule(config(data_dir, tmp_path, "train.batch_size=4"))
+    dm.setup("validate")
+    keys = [k for b in dm.val_dataloader() for k in b.keys]
+    assert keys == [make_sample(i, "test").key for i in range(TRAIN, TRAIN + TEST)]
+
+
+def test_warmup_then_cosine_schedule():
+    f = lambda s: warmup_cosine(s, warmup=4, total=14, min_ratio=0.1)  # noqa: E731
+    assert [f(s) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert f(4) == 1.0
+    assert f(9) == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.5)))  # half way: 0.55
+    assert f(14) == pytest.approx(0.1) and f(20) == pytest.approx(0.1)
+
+
+def test_bad_train_settings_are_config_errors(data_dir, tmp_path):
+    with pytest.raises(ConfigError, match="train.max_steps"):
+        train_sft(config(data_dir, tmp_path, "train.max_steps=0"), tracking=False)
+    with pytest.raises(ConfigError, match="train.min_lr_ratio"):
+        train_sft(config(data_dir, tmp_path, "train.min_lr_ratio=1.5"), tracking=False)
+
+
+# --- MLflow and the stage ----------------------------------------------------------------------------------
+
+
+def test_stage_logs_to_mlflow_and_a_resume_continues_the_run(data_dir, tmp_path, capsys):
+    mlflow = pytest.importorskip("mlflow")
+    from mlflow.tracking import MlflowClient
+
+    from stages.sft import main
+
+    uri = f"sqlite:///{tmp_path / 'mlruns.db'}"
+    MlflowClient(uri).create_experiment("t", artifact_location=(tmp_path / "artifacts").as_uri())
+    out = tmp_path / "sft"
+    args = [*SMALL, f"data.out={data_dir}", f"train.out={out}", "train.max_steps=3", "train.batch_size=4",
+            "train.checkpoint_every=2", "train.num_workers=0", "train.accelerator=cpu", "train.devices=1",
+            f"tracking.tracking_uri={uri}", "tracking.experiment=t"]
+    main(args)
+    assert "3 steps; test split: total" in capsys.readouterr().out
+    main([*args, "train.max_steps=5", "train.resume=last"])
+
+    client = MlflowClient(uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("t").experiment_id])
+    for term in ("dlm", "sap", "field", "total", "lr"):
+        assert [m.step for m in client.get_metric_history(run.info.run_id, f"train/{term}")] == [0, 1, 2, 3, 4]
+    totals = [m.value for m in client.get_metric_history(run.info.run_id, "train/total")]
+    assert totals == pytest.approx([float(r["total"]) for r in curve(out / "loss_curve.csv")], rel=1e-5)
+    assert run.data.params["train.max_steps"] == "3" and run.data.params["model.d_model"] == "32"
+    assert run.data.params["data.content_hash"] == shards.read_manifest(data_dir)["content_hash"]
+    assert run.data.tags["checkpoint"] == str((out / "last.ckpt").resolve())
+    assert "val/token_acc" in run.data.metrics
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"metrics.json", "loss_curve.csv", "resumed"} <= artifacts
+    assert run_info(out / "last.ckpt")["mlflow_run_id"] == run.info.run_id
+    del mlflow
