@@ -1,3 +1,10 @@
+# The SFT loss terms in one plot (the sft stage's own plot entry shows the total); runs with a term switched
+# off lack its column, and this plot reports it missing.
+plots:
+  - sft_loss_terms:
+      x: step
+      y:
+        ${train.out}/loss_curve.csv: [dlm, sap, field, total]
 stages:
   prepare:
     cmd: python -m stages.prepare
@@ -26,3 +33,95 @@ stages:
     outs:
       - ${baselines.out}/table.md:
           cache: false
+  evaluate:
+    cmd: python -m stages.evaluate
+    deps:
+      - ${eval.checkpoint}
+      - ${data.out}
+      - pipeline/baselines.py
+      - pipeline/decode
+      - pipeline/model
+      - pipeline/pdms
+      - pipeline/tokens.py
+      - pipeline/viz.py
+      - stages/evaluate.py
+    params:
+      - decode
+      - eval
+      - pdms
+    metrics:
+      - ${eval.out}/metrics.json:
+          cache: false
+    outs:
+      - ${eval.out}/table.md:
+          cache: false
+    plots:
+      - ${eval.out}/figures:
+          cache: false
+      - ${eval.out}/sweeps/draft_edit.csv:
+          cache: false
+          x: k_edit
+          y: pdms
+      - ${eval.out}/sweeps/draft_edit.png:
+          cache: false
+      - ${eval.out}/sweeps/goals.csv:
+          cache: false
+          x: n_goals
+          y: pdms
+      - ${eval.out}/sweeps/goals.png:
+          cache: false
+  rl:
+    cmd: python -m stages.rl
+    deps:
+      - ${rl.checkpoint}
+      - ${data.out}
+      - pipeline/decode
+      - pipeline/model
+      - pipeline/pdms
+      - pipeline/rl
+      - pipeline/tokens.py
+      - stages/rl.py
+    params:
+      - rl
+      - decode
+      - pdms
+      - eval.best_of
+      - eval.batch_size
+    outs:
+      - ${rl.out}/last.ckpt
+    metrics:
+      - ${rl.out}/metrics.json:
+          cache: false
+    plots:
+      - ${rl.out}/steps.csv:
+          cache: false
+          x: step
+          y: reward_mean
+  sft:
+    cmd: python -m stages.sft
+    deps:
+      - ${data.out}
+      - data_prep/shards.py
+      - data_prep/stream.py
+      - pipeline/losses.py
+      - pipeline/model
+      - pipeline/scene.py
+      - pipeline/tokens.py
+      - pipeline/training
+      - stages/sft.py
+    params:
+      - model
+      - tokens
+      - loss
+      - train
+    outs:
+      - ${train.out}/last.ckpt
+      - ${train.out}/checkpoints
+    metrics:
+      - ${train.out}/metrics.json:
+          cache: false
+    plots:
+      - ${train.out}/loss_curve.csv:
+          cache: false
+          x: step
+          y: total

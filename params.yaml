@@ -99,6 +99,7 @@ train:
   val_every: 0
   val_batches: 0
   num_workers: 1
+  torch_threads: 1
   shuffle_buffer: 512
   seed: 0
   out: outputs/sft
@@ -123,6 +124,7 @@ eval:
   out: outputs/evaluate
   label: SFT
   max_samples: 0
+  stride: 1
   batch_size: 16
   best_of: 6
   figures: 4
@@ -143,6 +145,7 @@ rl:
   clip_eps: 0.2
   lambda_kl: 0.01
   credit_edit: true
+  temperature: 1.0
   inner_steps: 2
   steps: 30
   scenes_per_step: 8

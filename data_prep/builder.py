@@ -55,6 +55,7 @@ HISTORY_FRAMES = (HISTORY_STEPS - 1) * PLAN_STRIDE  # 15: frames before t0 the e
 FUTURE_FRAMES = FUTURE_STEPS * PLAN_STRIDE  # 40: frames after t0 the ego must be recorded
 CAMERA_FRAMES = (-PLAN_STRIDE, 0)  # cameras at t0 - 0.5 s and t0
 _PACIFICA = EgoParams()
+MAP_GRID_M = 1e-3  # map polygon vertices are snapped to this grid
 
 
 @dataclass
@@ -85,6 +86,35 @@ def ego_params_from_box(length: float, width: float, height: float = _PACIFICA.h
     k = length / _PACIFICA.length
     return EgoParams(length=length, width=width, height=height,
                      rear_axle_to_center=_PACIFICA.rear_axle_to_center * k, wheel_base=_PACIFICA.wheel_base * k)
+
+
+def map_polygons(geometry: shapely.Geometry, base_id: str, kind: str, min_area: float = 1e-3) -> list[MapPolygon]:
+    """MapPolygons of a (multi)polygon: one per part, holes filled (MapPolygon holds an outer ring only), each
+    valid as the float32 ring it is stored as. The geometry is first snap-rounded to MAP_GRID_M, so that no
+    vertex lies closer to another part of its ring than float32 rounding (here or in a sample's frame) could
+    bridge; a ring that rounding still pinches is split. Parts are named base_id/k when there are several."""
+    rings = []
+    for part in _polygon_parts(shapely.set_precision(geometry, MAP_GRID_M), min_area):
+        ring = np.asarray(part.exterior.coords, np.float32)
+        if shapely.Polygon(ring).is_valid:
+            rings.append(ring)
+        else:
+            rings += [np.asarray(q.exterior.coords, np.float32)
+                      for q in _polygon_parts(shapely.make_valid(shapely.Polygon(ring)), min_area)]
+    return [MapPolygon(base_id if len(rings) == 1 else f"{base_id}/{k}", kind, r) for k, r in enumerate(rings)]
+
+
+def _polygon_parts(geometry: shapely.Geometry, min_area: float) -> list[shapely.Polygon]:
+    parts = shapely.get_parts(geometry)
+    return [g for g in parts if shapely.get_type_id(g) == shapely.GeometryType.POLYGON and g.area > min_area]
+
+
+def box_corners(states: np.ndarray, length: float, width: float) -> np.ndarray:
+    """(F, >=3) box-centre states x, y, heading -> (F, 4, 2) corners front-left, rear-left, rear-right, front-right."""
+    u = np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], axis=1)
+    n = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64) * [length / 2, width / 2]
+    return states[:, None, 0:2] + signs[None, :, 0:1] * u[:, None] + signs[None, :, 1:2] * n[:, None]
 
 
 def rear_axle_states(centre: np.ndarray, rear_axle_to_center: float, dt: float) -> np.ndarray:

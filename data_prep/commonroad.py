@@ -1,13 +1,15 @@
 """The `commonroad` source: CommonRoad scenario XML (e.g. the NGSIM set) -> Samples.
 
-Work unit = one distinct traffic window. Files that differ only in their planning problem carry the same
-traffic; they are grouped by a hash of every obstacle's id and initial state and read once (the first file
-by name names the window). Split: a window is "test" if its location (the benchmark id up to the first "-",
-e.g. USA_US101) starts with one of `test_locations`, or if it falls in the deterministic
-`test_window_fraction` share of its location's windows in the folder (ranked by a hash of the window id);
-never by sample.
-`data.max_files` caps the number of windows (one file is read per window), taken round-robin over
-locations so that a small run still sees every location.
+Work unit = one traffic window: the files that record the same traffic at overlapping times, found by
+data_prep.commonroad_windows (the same vehicles on the same, re-centred map, with shifted clocks; files with
+exactly the same traffic are read once). The first file by name names the window. Each vehicle-moment of a
+window is sampled once (duplicates across its files are counted as skipped "duplicate_sample"), with t0 on the
+window's clock. Split: a window is "test" if its location (the benchmark id up to the first "-", e.g.
+USA_US101) starts with one of `test_locations`, or if it falls in the deterministic `test_window_fraction`
+share of its location's windows in the folder (ranked by a hash of the window id); never by sample, so no
+vehicle-moment is in both splits.
+`data.max_files` caps the number of windows, taken round-robin over locations so that a small run still sees
+every location.
 
 Tracks: NGSIM positions are noisy. Each recorded segment's positions are smoothed with a Savitzky-Golay
 filter (`smoothing_window` steps of 0.1 s, `smoothing_order`); velocity and acceleration are the same
@@ -19,7 +21,9 @@ where the direction of noisy positions swings by up to pi. Static obstacles are 
 whole window.
 
 Ego candidates: every vehicle (car, truck, ...) recorded without a gap for at least `min_track_s`; one sample
-every `stride_s` on the window's timeline wherever its track covers t0 - 1.5 s ... t0 + 4 s. Ego geometry:
+every `stride_s` on the window's clock wherever its track covers t0 - 1.5 s ... t0 + 4 s. Dropped by design:
+samples whose logged ego box reaches a dead end of the lanelet network within the 4 s (the recording goes on
+where the map stops: "ego_runs_off_the_map"), and those whose route finds no lane ("no_route"). Ego geometry:
 data_prep.builder.ego_params_from_box (its box; axle distances scaled from the Pacifica). CommonRoad boxes
 have no height: BOX_HEIGHT_M is assumed per type.
 """
@@ -35,12 +39,13 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import savgol_filter
 
-from data_prep.builder import FUTURE_FRAMES, HISTORY_FRAMES, GlobalScene, Track, build_sample
-from data_prep.commonroad_xml import OBSTACLE_TYPE_MAP, VEHICLE_TYPES, XmlObstacle, XmlScenario, read_scenario, \
-    traffic_signature
+from data_prep.builder import FUTURE_FRAMES, HISTORY_FRAMES, GlobalScene, Track, box_corners, build_sample
+from data_prep.commonroad_windows import WindowFile, traffic_windows
+from data_prep.commonroad_xml import OBSTACLE_TYPE_MAP, VEHICLE_TYPES, XmlObstacle, XmlScenario, XmlTraffic, \
+    read_scenario, read_traffic
 from data_prep.errors import DataError, SkipReport
 from data_prep.geometry import wrap_angle
-from data_prep.lanelets import lanelet_map
+from data_prep.lanelets import MapExtent, lanelet_map, map_extent
 from pipeline.config import CommonRoadConfig, Config
 from pipeline.scene import AGENT_DT, Sample
 
@@ -52,10 +57,16 @@ DEFAULT_BOX_HEIGHT_M = 1.0
 
 @dataclass(frozen=True)
 class CommonRoadUnit:
-    window: str  # traffic window id: the stem of the first file (by name) that carries it
-    files: tuple[str, ...]  # every file with this traffic; the first is read
+    window: str  # traffic window id: the stem of its first file (by name)
+    files: tuple[str, ...]  # every file of the window, by name
     location: str
     split: str  # "train" | "test"
+    # (file, clock offset in steps) of each distinct recording to read; empty: files[0] alone, offset 0.
+    clocks: tuple[tuple[str, int], ...] = ()
+
+    @property
+    def recordings(self) -> tuple[tuple[str, int], ...]:
+        return self.clocks or ((self.files[0], 0),)
 
 
 def location_of(stem: str) -> str:
@@ -68,25 +79,27 @@ def work_units(cfg: Config) -> list[CommonRoadUnit]:
     files = sorted(root.glob("*.xml"))
     if not files:
         raise DataError(root, "data.root", "a folder with CommonRoad *.xml files", reason="no_input_files")
-    windows: dict[str, list[Path]] = defaultdict(list)
+    traffic: dict[str, list[XmlTraffic]] = defaultdict(list)
+    unreadable: dict[str, list[list[WindowFile]]] = defaultdict(list)
     for f in files:
         try:
-            key = traffic_signature(f)
-        except DataError:
-            key = f"unreadable:{f.name}"  # its own unit: unit_samples reports the error under data.on_error
-        windows[key].append(f)
-    by_location: dict[str, list[tuple[str, ...]]] = defaultdict(list)
-    for group in windows.values():
-        by_location[location_of(group[0].stem)].append(tuple(str(f) for f in group))
+            traffic[location_of(f.stem)].append(read_traffic(f))
+        except DataError:  # its own window: unit_samples reports the error under data.on_error
+            unreadable[location_of(f.stem)].append([WindowFile(str(f), 0, False)])
     cr = cfg.data.commonroad
     per_location = []
-    for location in sorted(by_location):
-        groups = sorted(by_location[location])
-        test = _test_windows([Path(g[0]).stem for g in groups], location, cr)
-        per_location.append([CommonRoadUnit(Path(g[0]).stem, g, location, "test" if Path(g[0]).stem in test else "train")
-                             for g in groups])
+    for location in sorted(traffic.keys() | unreadable.keys()):
+        windows = sorted(traffic_windows(traffic[location]) + unreadable[location], key=lambda w: w[0].path)
+        test = _test_windows([Path(w[0].path).stem for w in windows], location, cr)
+        per_location.append([_unit(w, location, test) for w in windows])
     units = [loc[rank] for rank in range(max(map(len, per_location))) for loc in per_location if rank < len(loc)]
     return units[: cfg.data.max_files] if cfg.data.max_files > 0 else units
+
+
+def _unit(window: list[WindowFile], location: str, test: set[str]) -> CommonRoadUnit:
+    name = Path(window[0].path).stem
+    return CommonRoadUnit(name, tuple(f.path for f in window), location, "test" if name in test else "train",
+                          tuple((f.path, f.offset) for f in window if not f.duplicate))
 
 
 def _test_windows(windows: list[str], location: str, cr: CommonRoadConfig) -> set[str]:
@@ -96,43 +109,90 @@ def _test_windows(windows: list[str], location: str, cr: CommonRoadConfig) -> se
     return set(ranked[: round(cr.test_window_fraction * len(windows))])
 
 
+@dataclass
+class _Recording:
+    """One file of a window, read: its scene, its clock offset on the window's clock, where its map ends."""
+
+    scenario: XmlScenario
+    scene: GlobalScene
+    offset: int
+    extent: MapExtent
+
+
 def unit_samples(unit: CommonRoadUnit, cfg: Config, report: SkipReport) -> Iterator[Sample]:
+    """Samples of one traffic window. A vehicle at one moment of the window's clock is sampled once, from the
+    recording that holds the most frames after t0 (the most agent future), the first such file on ties; t0
+    runs on the window's clock (meta t0), every stride_s of it; meta["file"] names the file it was built from."""
     cr = cfg.data.commonroad
-    try:
-        scn = read_scenario(unit.files[0])
-        scene = scene_from_scenario(scn, cr, unit.window, unit.location)
-    except DataError as err:
-        report.handle(err)
-        return
-    stride = round(cr.stride_s / scene.dt)
-    for ego in ego_candidates(scn, scene, cr, report):
-        valid = scene.tracks[ego].valid
-        for t0 in range(0, len(valid), stride):
-            lo, hi = t0 - HISTORY_FRAMES, t0 + FUTURE_FRAMES
-            if lo < 0 or hi >= len(valid) or not valid[lo : hi + 1].all():
-                continue
-            sample = build_sample(scene, ego, t0, render=cfg.data.render, radius_m=cr.radius_m)
-            if not len(sample.map.route):
-                report.skip("no_route", f"{unit.window}: ego {scene.tracks[ego].token} at t0 step {t0} "
-                                        "is not on the lane graph")
-                continue
-            sample.meta["split"] = unit.split
-            yield sample
+    recordings = []
+    for path, offset in unit.recordings:
+        try:
+            scn = read_scenario(path)
+            recordings.append(_Recording(scn, scene_from_scenario(scn, cr, unit.window, unit.location), offset,
+                                         map_extent(scn)))
+        except DataError as err:
+            report.handle(err)
+    for r, ego, t0 in _sample_windows(recordings, cr, report):
+        rec = recordings[r]
+        track = rec.scene.tracks[ego]
+        where = f"{unit.window}: ego {track.token} at t0 step {rec.offset + t0}"
+        if rec.extent.runs_off(box_corners(track.states[t0 : t0 + FUTURE_FRAMES + 1], track.length, track.width)):
+            report.skip("ego_runs_off_the_map", f"{where} reaches a dead end of the lanelet network")
+            continue
+        sample = build_sample(rec.scene, ego, t0, render=cfg.data.render, radius_m=cr.radius_m)
+        if not len(sample.map.route):
+            report.skip("no_route", f"{where} is not on the lane graph")
+            continue
+        sample.meta["t0"] = round((rec.offset + t0) * rec.scene.dt, 6)
+        sample.meta["file"] = Path(rec.scenario.path).stem
+        sample.meta["split"] = unit.split
+        yield sample
 
 
-def ego_candidates(scn: XmlScenario, scene: GlobalScene, cr: CommonRoadConfig, report: SkipReport) -> list[int]:
-    """Dynamic vehicles with a gap-free record of at least min_track_s (shorter ones are counted as skipped,
-    one count per vehicle)."""
+def _sample_windows(recordings: list[_Recording], cr: CommonRoadConfig, report: SkipReport
+                    ) -> list[tuple[int, int, int]]:
+    """(recording, ego track, t0 on its timeline) of every sample to build, in recording and time order.
+    Vehicles too short in every recording are counted once each; a vehicle-moment offered by several
+    recordings is built from one of them and the others are counted as duplicates."""
+    best: dict[tuple[str, int], tuple[tuple[int, int], int, int, int]] = {}
+    short: set[str] = set()
+    long: set[str] = set()
+    for r, rec in enumerate(recordings):
+        stride = round(cr.stride_s / rec.scene.dt)
+        total = len(rec.scene.tracks[0].valid) if rec.scene.tracks else 0
+        candidates, too_short = ego_candidates(rec.scenario, rec.scene, cr)
+        short |= too_short
+        long |= {rec.scene.tracks[e].token for e in candidates}
+        for ego in candidates:
+            valid = rec.scene.tracks[ego].valid
+            for t0 in range(-rec.offset % stride, len(valid), stride):  # on the window clock's stride grid
+                lo, hi = t0 - HISTORY_FRAMES, t0 + FUTURE_FRAMES
+                if lo < 0 or hi >= len(valid) or not valid[lo : hi + 1].all():
+                    continue
+                key = (rec.scene.tracks[ego].token, rec.offset + t0)
+                rank = (total - t0, -r)
+                if key in best:
+                    report.skip("duplicate_sample", f"ego {key[0]} at window step {key[1]} is in several files")
+                    if best[key][0] >= rank:
+                        continue
+                best[key] = (rank, r, ego, t0)
+    for _ in short - long:
+        report.skip("ego_track_too_short")
+    return sorted((r, ego, t0) for _, r, ego, t0 in best.values())
+
+
+def ego_candidates(scn: XmlScenario, scene: GlobalScene, cr: CommonRoadConfig) -> tuple[list[int], set[str]]:
+    """Dynamic vehicles with a gap-free record of at least min_track_s, and the ids of the shorter ones."""
     need = round(cr.min_track_s / scene.dt)
-    out = []
+    out, short = [], set()
     for i, (obstacle, track) in enumerate(zip(scn.obstacles, scene.tracks)):
         if obstacle.static or obstacle.type not in VEHICLE_TYPES:
             continue
         if _longest_run(track.valid) - 1 >= need:
             out.append(i)
         else:
-            report.skip("ego_track_too_short")
-    return out
+            short.add(track.token)
+    return out, short
 
 
 def scene_from_scenario(scn: XmlScenario, cr: CommonRoadConfig, window: str, location: str) -> GlobalScene:

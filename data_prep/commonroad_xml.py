@@ -78,10 +78,38 @@ def read_scenario(path: str | Path) -> XmlScenario:
     return _Reader(str(path), root).scenario()
 
 
+@dataclass
+class XmlTraffic:
+    """What grouping a folder into traffic windows needs from one file (data_prep.commonroad_windows)."""
+
+    path: str
+    signature: str  # traffic_signature
+    anchors: dict[str, np.ndarray]  # lanelet id -> first point of its left bound: the map frame
+    obstacles: list[XmlObstacle]  # dynamic obstacles
+
+
 def traffic_signature(path: str | Path) -> str:
     """A hash of every obstacle's id and initial state: files that differ only in their planning problem
     share it. Reads only what it hashes, so the folder can be grouped before anything is built."""
+    return _signature(_parse_root(path))
+
+
+def read_traffic(path: str | Path) -> XmlTraffic:
+    """One parse of the file: its traffic signature, lanelet anchors and dynamic obstacles."""
     root = _parse_root(path)
+    reader = _Reader(str(path), root)
+    anchors = {}
+    for node in root.findall("lanelet"):
+        lid = node.get("id")
+        point = node.find("leftBound/point")
+        if lid and point is not None:
+            where = f"lanelet[id={lid}]/leftBound/point[0]"
+            anchors[lid] = np.array([reader.number(point, "x", where), reader.number(point, "y", where)])
+    obstacles = [o for o in (reader.obstacle(n) for n in _obstacle_nodes(root)) if not o.static]
+    return XmlTraffic(str(path), _signature(root), anchors, obstacles)
+
+
+def _signature(root: ET.Element) -> str:
     items = []
     for node in _obstacle_nodes(root):
         init = node.find("initialState")

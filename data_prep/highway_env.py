@@ -49,6 +49,13 @@ OBSTACLE_HEIGHT_M = 1.0
 # yaw rate = v sin(beta) / (LENGTH / 2)): its rear axle is LENGTH / 2 behind the centre, wheelbase = LENGTH.
 EGO_PARAMS = EgoParams(length=Vehicle.LENGTH, width=Vehicle.WIDTH, rear_axle_to_center=Vehicle.LENGTH / 2,
                        wheel_base=Vehicle.LENGTH, height=VEHICLE_HEIGHT_M)
+# The expert's curve-speed limit (CurveSpeedIDMVehicle). highway-env's IDM keeps its target speed through any bend:
+# 9 m/s through intersection-v0's 9 m right turns is 9 m/s^2 of lateral acceleration, which no driver does and which
+# NAVSIM's LQR tracker, replaying the logged expert, overshoots by 2.4 m (0.9 m at 6 m/s).
+CURVE_LAT_ACCEL_MPS2 = 2.0  # comfortable lateral acceleration in bends
+CURVE_BRAKE_MPS2 = 1.5  # the deceleration the expert plans with to reach a bend's speed
+CURVE_PREVIEW_M = 40.0  # how far along its route it looks for bends
+CURVE_STEP_M = 1.0  # curvature sampled this often along the lanes ahead
 # intersection-v0 rewrites these IDMVehicle class attributes when it builds its traffic; they are restored after
 # every episode, so an episode's traffic does not depend on which episodes ran before it in the same process.
 _IDM_CLASS_ATTRS = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")
@@ -172,10 +179,52 @@ def make_env(env_id: str):
         return gymnasium.make(env_id, config=config).unwrapped
 
 
+class CurveSpeedIDMVehicle(IDMVehicle):
+    """highway-env's IDM/MOBIL driver with a curve-speed limit: its IDM target speed is capped, at every step,
+    by the speed from which it can slow at CURVE_BRAKE_MPS2 to sqrt(CURVE_LAT_ACCEL_MPS2 / curvature) at each
+    point of the lanes it will drive over the next CURVE_PREVIEW_M (its route, else highway-env's own next-lane
+    rule). Lane changes, car following and the steering controller are highway-env's."""
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        if ego_vehicle is not self:  # MOBIL asking how this vehicle's IDM would react as someone else's follower
+            return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+        target = self.target_speed
+        self.target_speed = min(target, self.curve_speed())
+        try:
+            return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+        finally:
+            self.target_speed = target
+
+    def curve_speed(self) -> float:
+        network = self.road.network
+        index = self.target_lane_index
+        lane = network.get_lane(index)
+        s = max(float(lane.local_coordinates(self.position)[0]), 0.0)
+        route = list(self.route or [])  # next_lane consumes the route it is given: a copy
+        travelled, limit = 0.0, np.inf
+        while travelled < CURVE_PREVIEW_M:
+            stations = np.arange(s, float(lane.length), CURVE_STEP_M)
+            if len(stations):
+                curvature = np.array([lane_curvature(lane, st) for st in stations])
+                bend = np.sqrt(CURVE_LAT_ACCEL_MPS2 / np.maximum(curvature, 1e-6))
+                limit = min(limit, float(np.min(np.sqrt(bend**2 + 2 * CURVE_BRAKE_MPS2 * (travelled + stations - s)))))
+            travelled += float(lane.length) - s
+            nxt = network.next_lane(index, route=route, position=lane.position(lane.length, 0.0))
+            if nxt == index:
+                break
+            index, lane, s = nxt, network.get_lane(nxt), 0.0
+        return limit
+
+
+def lane_curvature(lane, s: float, h: float = 0.5) -> float:
+    """|d heading / ds| of a highway-env lane at s, by a central difference over +-h metres."""
+    return abs(float(np.angle(np.exp(1j * (lane.heading_at(s + h) - lane.heading_at(s - h)))))) / (2 * h)
+
+
 def _install_expert(env) -> tuple[object, IDMVehicle]:
-    """Replace the controlled vehicle by an IDMVehicle at the same state, with the same route and target."""
+    """Replace the controlled vehicle by the expert at the same state, with the same route and target."""
     road, controlled = env.road, env.vehicle
-    expert = IDMVehicle.create_from(controlled)
+    expert = CurveSpeedIDMVehicle.create_from(controlled)
     road.vehicles[road.vehicles.index(controlled)] = expert
     env.vehicle = expert
     return road, expert

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
+from data_prep.builder import map_polygons
 from pipeline.scene import Lane, MapData, MapPolygon
 
 MIRROR = np.array([1.0, -1.0])
@@ -119,9 +120,9 @@ def road_map(network, env_id: str, step_m: float = 2.0, max_lane_length_m: float
     for (edge, piece), members in by_block.items():
         if junction_of(env_id, edge) is None:
             block_id = f"{edge[0]}>{edge[1]}" + (f":{piece}" if ":" in members[0].id else "")
-            polygons += _outer_rings(shapely.union_all([shapes[m.id] for m in members]), block_id, "ROADBLOCK")
+            polygons += map_polygons(shapely.union_all([shapes[m.id] for m in members]), block_id, "ROADBLOCK")
     for junction, parts in junction_parts.items():
-        polygons += _outer_rings(shapely.union_all(parts), junction, "INTERSECTION")
+        polygons += map_polygons(shapely.union_all(parts), junction, "INTERSECTION")
     return MapData(polygons=polygons, lanes=lanes, route=np.zeros((0, 2), np.float32), route_lane_ids=[])
 
 
@@ -247,22 +248,3 @@ def _merge_flare(connector, join: np.ndarray, ring_id: str, shapes: dict, radius
     outer edge is convex, so the hull adds the flare vehicles cut across and nothing outside the ring."""
     both = shapely.union(connector, shapes[ring_id])
     return shapely.convex_hull(shapely.intersection(both, shapely.Point(join).buffer(radius_m)))
-
-
-def _outer_rings(geometry, base_id: str, kind: str) -> list[MapPolygon]:
-    """One polygon per part of a (multi)polygon, holes filled (MapPolygon holds an outer ring only), valid as the
-    float32 ring it is stored as: rounding can pinch a ring where two lanes touch at a point; such a ring is split."""
-    rings = []
-    for part in _polygon_parts(geometry):
-        ring = np.asarray(part.exterior.coords, np.float32)
-        stored = shapely.Polygon(ring)
-        if stored.is_valid:
-            rings.append(ring)
-        else:
-            rings += [np.asarray(q.exterior.coords, np.float32) for q in _polygon_parts(shapely.make_valid(stored))]
-    return [MapPolygon(base_id if len(rings) == 1 else f"{base_id}/{k}", kind, r) for k, r in enumerate(rings)]
-
-
-def _polygon_parts(geometry) -> list:
-    parts = shapely.get_parts(geometry)
-    return [g for g in parts if shapely.get_type_id(g) == shapely.GeometryType.POLYGON and g.area > 1e-3]

@@ -24,15 +24,22 @@ neighbouring lanelets' bounds do not split a roadblock; holes are dropped (MapPo
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import shapely
 
+from data_prep.builder import map_polygons
 from data_prep.commonroad_xml import XmlLanelet, XmlScenario
 from data_prep.errors import DataError
 from pipeline.scene import Lane, MapData, MapPolygon
 
 CROSSING_AREA_M2 = 1.0
-CLOSING_M = 0.1
+CLOSING_M = 0.1  # closes the float-level slivers between neighbouring lanelets of one roadblock
+JUNCTION_CLOSING_M = 2.0  # an intersection's surface includes the notches between its lanes narrower than 4 m
+GAP_M = 1.0  # uncovered strips between drivable areas narrower than this are road surface
+MIN_GAP_AREA_M2 = 0.01
+TOUCH_M = 1e-3  # a gap piece joins every area it shares boundary with
 
 
 def lanelet_map(scn: XmlScenario) -> MapData:
@@ -58,11 +65,51 @@ def lanelet_map(scn: XmlScenario) -> MapData:
     polygons = [MapPolygon(ll.id, "LANE_CONNECTOR" if ll.id in inside else "LANE", _ring(polys[ll.id]))
                 for ll in lanelets]
     outside = [ll for ll in lanelets if ll.id not in inside]
-    for k, group in enumerate(_groups([ll.id for ll in outside], _same_direction_pairs(outside))):
-        polygons += _union_polygons(f"roadblock:{k}", "ROADBLOCK", [polys[i] for i in group])
-    for k, group in enumerate(junctions):
-        polygons += _union_polygons(f"intersection:{k}", "INTERSECTION", [polys[i] for i in group])
+    areas = [(f"roadblock:{k}", "ROADBLOCK", _closed_union([polys[i] for i in group], CLOSING_M))
+             for k, group in enumerate(_groups([ll.id for ll in outside], _same_direction_pairs(outside)))]
+    areas += [(f"intersection:{k}", "INTERSECTION", _closed_union([polys[i] for i in group], JUNCTION_CLOSING_M))
+              for k, group in enumerate(junctions)]
+    gaps = gap_fill(list(polys.values()), [shape for _, _, shape in areas])
+    for prefix, kind, shape in areas:
+        touching = [g for g in gaps if shapely.area(shapely.intersection(shape, shapely.buffer(g, TOUCH_M))) > 0]
+        polygons += map_polygons(shapely.union_all([shape, *touching]) if touching else shape, prefix, kind)
     return MapData(polygons=polygons, lanes=lanes, route=np.zeros((0, 2), np.float32), route_lane_ids=[])
+
+
+def gap_fill(lanelets: list[shapely.Polygon], areas: list[shapely.Geometry]) -> list[shapely.Geometry]:
+    """The pieces of road surface between drivable areas that no lanelet covers and that are narrower than
+    GAP_M: where two roadblocks part (a ramp's gore, the first metres of a diverging lane), where bounds of
+    neighbouring lanelets were drawn apart. Found by closing the lanelets' union by GAP_M / 2."""
+    union = shapely.union_all(lanelets)
+    closed = _closing(union, GAP_M / 2)
+    covered = shapely.union_all([union, *areas])
+    return [g for g in shapely.get_parts(shapely.difference(closed, covered)) if shapely.area(g) > MIN_GAP_AREA_M2]
+
+
+@dataclass
+class MapExtent:
+    """The lanelet network's surface and its dead ends: where a recorded box can leave the mapped road."""
+
+    surface: shapely.Geometry  # union of the lanelet polygons
+    ends: shapely.Geometry  # the end edge of every lanelet without successor, the start edge of every one without predecessor
+
+    def runs_off(self, corners: np.ndarray) -> bool:
+        """Whether any of the (..., 2) points lies off the surface with a dead end as its nearest edge: the
+        recording goes on where the map stops (not a box overhanging the road's side)."""
+        pts = shapely.points(np.asarray(corners, np.float64).reshape(-1, 2))
+        off = pts[~shapely.contains(self.surface, pts)]
+        if len(off) == 0 or self.ends.is_empty:
+            return False
+        return bool(np.any(shapely.distance(self.ends, off) <= shapely.distance(self.surface, off) + 1e-6))
+
+
+def map_extent(scn: XmlScenario) -> MapExtent:
+    polys = [_lanelet_polygon(scn.path, ll) for ll in scn.lanelets]
+    ends = [shapely.LineString([ll.left[-1], ll.right[-1]]) for ll in scn.lanelets if not ll.successors]
+    ends += [shapely.LineString([ll.left[0], ll.right[0]]) for ll in scn.lanelets if not ll.predecessors]
+    surface = shapely.union_all(polys)
+    shapely.prepare(surface)
+    return MapExtent(surface, shapely.union_all(ends) if ends else shapely.GeometryCollection())
 
 
 def crossing_lanelets(lanelets: list[XmlLanelet], polys: dict[str, shapely.Polygon]) -> set[str]:
@@ -143,10 +190,12 @@ def _groups(ids: list[str], pairs: list[tuple[str, str]]) -> list[list[str]]:
     return list(groups.values())
 
 
-def _union_polygons(prefix: str, kind: str, polys: list[shapely.Polygon]) -> list[MapPolygon]:
-    union = shapely.union_all(polys).buffer(CLOSING_M, join_style="mitre").buffer(-CLOSING_M, join_style="mitre")
-    parts = list(union.geoms) if hasattr(union, "geoms") else [union]
-    parts = [p for p in parts if p.area > 0]
-    if len(parts) == 1:
-        return [MapPolygon(prefix, kind, _ring(parts[0]))]
-    return [MapPolygon(f"{prefix}.{k}", kind, _ring(p)) for k, p in enumerate(parts)]
+def _closed_union(polys: list[shapely.Polygon], radius: float) -> shapely.Geometry:
+    """Union closed by radius (buffer out, then in). The mitred buffers bevel spikes sharper than their mitre
+    limit, so the union itself is added back: the result always covers every lanelet."""
+    union = shapely.union_all(polys)
+    return shapely.union(union, _closing(union, radius))
+
+
+def _closing(geometry: shapely.Geometry, radius: float) -> shapely.Geometry:
+    return geometry.buffer(radius, join_style="mitre").buffer(-radius, join_style="mitre")

@@ -137,6 +137,9 @@ class TrainConfig:
     val_every: int = 0  # steps between validations on the test split during training; 0 = only at the end
     val_batches: int = 0  # batches per validation during training; 0 = the whole test split (the end: always whole)
     num_workers: int = 1  # DataLoader worker processes per device (each needs its own train shard); 0 = in-process
+    # torch intra-op CPU threads of the training process (0 = torch's default, one per core). 1 suits a small CPU,
+    # where the loader workers take the other cores (on 2 busy cores, 2 threads made tiny's steps 4x slower).
+    torch_threads: int = 1
     shuffle_buffer: int = 512
     seed: int = 0  # data order and every random draw are functions of (seed, step, rank): resumes are exact
     out: str = "outputs/sft"
@@ -173,6 +176,7 @@ class EvalConfig:
     out: str = "outputs/evaluate"
     label: str = "SFT"  # the checkpoint's training regime, naming the planner's rows of the table
     max_samples: int = 0  # 0 = the whole test split
+    stride: int = 1  # every stride-th test sample (a subset spread over the split's logs and locations)
     batch_size: int = 16  # scenes planned together (each with best_of goals); <= pdms.scene_cache_size
     best_of: int = 6  # goals decoded per scene; goal 0 gives the single-trajectory rows, all give best-of-N
     figures: int = 4  # scenes per qualitative figure
@@ -191,6 +195,8 @@ class RLConfig:
     clip_eps: float = 0.2
     lambda_kl: float = 0.01  # weight of the k3 KL estimate against the frozen reference (the SFT checkpoint)
     credit_edit: bool = True  # False: drafting-only credit (the ablation)
+    credit_goal: bool = True  # the decision (goal tokens unmasked from the all-[MASK] block) as transition 0
+    temperature: float = 1.0  # of the rollout policy (goals, drafting, AutoEdit); ratios and the KL are under it
     inner_steps: int = 2  # optimisation epochs over each batch of rollouts (the first one at ratio 1)
     steps: int = 30  # RL steps: rollouts of scenes_per_step train scenes, then inner_steps updates
     scenes_per_step: int = 8

@@ -108,8 +108,8 @@ def goals_panel(ax, scene: FigureScene) -> None:
 
 
 def autoedit_panel(ax, scene: FigureScene) -> None:
-    """Paper Figs. 4-5: drafts semi-transparent, the plans after AutoEdit solid, PDMS draft -> final at the
-    endpoints."""
+    """Paper Figs. 4-5: drafts semi-transparent, the plans after AutoEdit solid; each endpoint carries its goal's
+    number, whose PDMS draft -> final the legend gives (endpoints 1-2 m apart leave no room for the numbers)."""
     valid = np.flatnonzero(scene.valid)
     draw_scene(ax, scene.sample, view_extent([scene.drafts[valid], scene.finals[valid], scene.sample.expert]))
     for rank, g in enumerate(valid):
@@ -117,10 +117,12 @@ def autoedit_panel(ax, scene: FigureScene) -> None:
         h, v = _path(scene.drafts[g]).T
         ax.plot(h, v, color=colour, lw=3.5, alpha=0.3, solid_capstyle="round", zorder=5)
         h, v = _path(scene.finals[g]).T
-        ax.plot(h, v, color=colour, lw=1.3, marker="o", ms=1.8, zorder=6)
-        ax.annotate(f"{scene.pdms_draft[g]:.2f}\u2192{scene.pdms_final[g]:.2f}", (h[-1], v[-1]),
-                    xytext=(3, 3), textcoords="offset points", fontsize=5, color=colour, zorder=8)
+        ax.plot(h, v, color=colour, lw=1.3, marker="o", ms=1.8, zorder=6,
+                label=f"goal {rank + 1}: PDMS {scene.pdms_draft[g]:.2f} \u2192 {scene.pdms_final[g]:.2f}")
+        ax.annotate(str(rank + 1), (h[-1], v[-1]), xytext=(3 if rank % 2 else -7, 0), textcoords="offset points",
+                    fontsize=5, color=colour, zorder=8)
     _expert(ax, scene.sample)
+    ax.legend(fontsize=5, loc="lower left", framealpha=0.8)
 
 
 def scene_grid(scenes: Sequence[FigureScene], panel, title: str, columns: int = 2) -> Figure:
@@ -135,7 +137,7 @@ def scene_grid(scenes: Sequence[FigureScene], panel, title: str, columns: int = 
         panel(ax, scene)
         m = scene.sample.meta
         ax.set_title(f"{m['source']} {m['log']} ego {m['ego_id']} t0={float(m['t0']):.1f}s", fontsize=6)
-    fig.suptitle(title, fontsize=8)
+    fig.suptitle(title, fontsize=8, wrap=True)
     return fig
 
 

@@ -2,7 +2,7 @@
 human log, constant velocity and PDM-Closed; the qualitative figures and the inference-budget sweeps.
 
     python -m stages.evaluate [key=value ...]      e.g. eval.checkpoint=outputs/sft/last.ckpt data.out=data/ngsim
-                                                   eval.max_samples=500 eval.sweep=none
+                                                   eval.stride=3 eval.sweep=none
 
 Writes metrics.json, table.md, figures/ and sweeps/ under eval.out (see pipeline.decode.report) and logs the
 same numbers, the table and the figures to MLflow.
@@ -27,7 +27,7 @@ def _log_run(cfg: Config, report: Report, seconds: float) -> None:
 
     from pipeline.tracking import start_run
 
-    metrics = {f"{method}/{m}": v for method, per in report.summary.items() if isinstance(per, dict)
+    metrics = {f"{method}.{m}": v for method, per in report.summary.items() if isinstance(per, dict)
                for m, v in per.items()}
     metrics.update({k: v for k, v in report.summary.items() if not isinstance(v, dict)})
     with start_run(cfg, "evaluate", tags={"checkpoint": cfg.eval.checkpoint, "data": cfg.data.out}):
@@ -35,7 +35,7 @@ def _log_run(cfg: Config, report: Report, seconds: float) -> None:
         for name, rows in report.sweeps.items():
             series, step = ("s_draft", "k_edit") if name == "draft_edit" else ("nms_radius_m", "n_goals")
             for r in rows:
-                mlflow.log_metric(f"sweep_{name}/{series}_{r[series]:g}/pdms", r["pdms"], step=int(r[step]))
+                mlflow.log_metric(f"sweep_{name}.{series}_{r[series]:g}.pdms", r["pdms"], step=int(r[step]))
         for path in report.files:
             folder = path.parent.relative_to(cfg.eval.out).as_posix()
             mlflow.log_artifact(str(path), artifact_path=None if folder == "." else folder)
@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
     try:
         sweeps_to_run(cfg.eval)
+        samples = first_samples(lambda: shards.read_samples(cfg.data.out, "test"), int(cfg.eval.stride))
         device = resolve_device(cfg.eval.device)
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -53,12 +54,11 @@ def main(argv: list[str] | None = None) -> None:
 
     planner, _ = load_planner(cfg.eval.checkpoint, map_location=device)
     planner = planner.to(device).eval()
-    available = shards.read_manifest(cfg.data.out)["splits"]["test"]["samples"]
+    available = -(-shards.read_manifest(cfg.data.out)["splits"]["test"]["samples"] // int(cfg.eval.stride))
     total = min(available, cfg.eval.max_samples or available)
     start = time.perf_counter()
     with tqdm(total=total, desc="evaluate", unit="scene", file=sys.stderr) as bar:
-        report = run_report(planner, first_samples(lambda: shards.read_samples(cfg.data.out, "test")), cfg,
-                            bar.update)
+        report = run_report(planner, samples, cfg, bar.update)
     seconds = time.perf_counter() - start
     print(report.table, end="")
     print(f"{report.summary['samples']} test samples in {seconds:.0f} s -> {cfg.eval.out}", file=sys.stderr)

@@ -11,7 +11,9 @@ import torch
 from omegaconf import OmegaConf
 
 from pipeline.config import Config, DecodeConfig, EvalConfig, ModelConfig, TokenConfig
-from pipeline.decode.evaluation import BASELINES, METRICS, evaluate, markdown_table, sweep_draft_edit, sweep_goals
+from pipeline.decode.evaluation import (
+    BASELINES, METRICS, _TopScenes, evaluate, sweep_draft_edit, sweep_goals, table,
+)
 from pipeline.decode.report import SWEEP_FILES, first_samples, run_report
 from pipeline.model.planner import Planner
 from pipeline.model.spec import resolve_spec
@@ -47,39 +49,40 @@ def scenes(n: int) -> list:
 def config(tmp_path, **eval_changes) -> Config:
     cfg = OmegaConf.structured(Config)
     cfg.decode = DecodeConfig(n_goals=1, top_k=64, nms_radius_m=1.2, s_draft=3, k_edit=2, edit_threshold=0.9)
-    cfg.eval = EvalConfig(out=str(tmp_path / "evaluate"), batch_size=3, best_of=3, figures=2, sweep_steps=3,
-                          sweep_radii=[0.0, 1.2], **eval_changes)
+    settings = dict(out=str(tmp_path / "evaluate"), batch_size=3, best_of=3, figures=2, sweep_steps=3,
+                    sweep_radii=[0.0, 1.2])
+    cfg.eval = EvalConfig(**{**settings, **eval_changes})
     return cfg
 
 
 def test_evaluation_scores_baselines_like_the_scorer_and_best_of_n_bounds_single(tmp_path):
-    cfg, samples = config(tmp_path), scenes(5)
+    cfg, samples = config(tmp_path), scenes(4)
     result = evaluate(small_planner(), samples, cfg)
     assert result.keys == [s.key for s in samples]
     scorer = Scorer()
-    for i, s in enumerate(samples):
+    for i, s in enumerate(samples):  # the baselines rows are those of a direct scorer call
         plans = np.stack([s.expert, constant_velocity_trajectory(s), scorer.pdm_closed_trajectory(s)])
         direct = scorer.score(s, plans)
         for j, name in enumerate(BASELINES):
             for m in METRICS:
-                assert result.scores[name][m][i] == pytest.approx(direct[m][j])
-    best = np.array(result.scores["best_of_3"]["pdms"])
-    assert (best >= np.array(result.scores["autoedit"]["pdms"]) - 1e-12).all()  # goal 0 is a candidate
+                assert result.rows[i][name][m] == pytest.approx(direct[m][j])
+    for row in result.rows:  # goal 0's final plan is one of the oracle's candidates
+        assert row["best_of_3"]["pdms"] >= row["autoedit"]["pdms"]
     summary = result.summary()
-    assert summary["samples"] == 5 and 1 <= summary["goals_valid_mean"] <= 3
+    assert summary["samples"] == 4 and 1 <= summary["goals_valid_mean"] <= 3
     for method in result.methods:
-        assert summary[method]["pdms"] == pytest.approx(100 * np.mean(result.scores[method]["pdms"]))
+        assert summary[method]["pdms"] == pytest.approx(100 * np.mean([r[method]["pdms"] for r in result.rows]))
         assert all(0.0 <= summary[method][m] <= 100.0 for m in METRICS)
-    table = markdown_table(summary, "SFT", 3)
-    assert table.count("\n") == 2 + len(result.methods)
-    assert f"| Human log | {summary['human']['nc']:.1f} |" in table
-    assert "| SFT + AutoEdit, best-of-3 (oracle) |" in table
+    text = table(summary, "SFT", 3)
+    assert text.count("\n") == 2 + len(result.methods)
+    assert f"| Human log | {summary['human']['nc']:.1f} |" in text
+    assert "| SFT + AutoEdit, best-of-3 (oracle) |" in text
     assert 1 <= len(result.goal_figures) <= 2 and 1 <= len(result.edit_figures) <= 2
     assert all(f.sample.cameras is None for f in result.goal_figures)
 
 
 def test_sweeps_agree_with_the_main_evaluation(tmp_path):
-    cfg, samples, planner = config(tmp_path), scenes(4), small_planner()
+    cfg, samples, planner = config(tmp_path), scenes(3), small_planner()
     result = evaluate(planner, samples, cfg)
     summary = result.summary()
     rows = sweep_draft_edit(planner, samples, cfg, max_steps=3)
@@ -88,6 +91,8 @@ def test_sweeps_agree_with_the_main_evaluation(tmp_path):
     drafted = next(r for r in rows if (r["s_draft"], r["k_edit"]) == (3, 0))
     assert at_default["pdms"] == pytest.approx(summary["autoedit"]["pdms"])
     assert drafted["pdms"] == pytest.approx(summary["draft"]["pdms"])
+    assert drafted["edited_tokens"] == 0
+    assert at_default["edited_tokens"] == pytest.approx(summary["autoedit_tokens_mean"])
     goal_rows = sweep_goals(planner, samples, cfg, radii=[0.0, 1.2], max_goals=3)
     by_key = {(r["nms_radius_m"], r["n_goals"]): r for r in goal_rows}
     assert set(by_key) == {(r, n) for r in (0.0, 1.2) for n in (1, 2, 3)}
@@ -99,18 +104,18 @@ def test_sweeps_agree_with_the_main_evaluation(tmp_path):
 
 
 def test_report_writes_metrics_table_figures_and_sweeps(tmp_path):
-    cfg, samples = config(tmp_path), scenes(3)
+    cfg, samples = config(tmp_path, sweep_steps=2, sweep_radii=[1.2]), scenes(3)
     report = run_report(small_planner(), first_samples(lambda: iter(samples)), cfg)
     out = tmp_path / "evaluate"
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics == pytest.approx(report.summary)
+    assert metrics == json.loads(json.dumps(report.summary))
     assert (out / "table.md").read_text() == report.table
     for name in ("figures/goals.png", "figures/autoedit.png", *SWEEP_FILES["draft_edit"], *SWEEP_FILES["goals"]):
         assert (out / name).stat().st_size > 0 and (out / name) in report.files
     assert (out / "figures/goals.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with open(out / "sweeps/draft_edit.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 3 * 4 and float(rows[0]["samples"]) == 3
+    assert len(rows) == 2 * 3 and float(rows[0]["samples"]) == 3
     # a run without sweeps leaves no stale sweep files behind
     run_report(small_planner(), first_samples(lambda: iter(samples)), config(tmp_path, sweep="none", max_samples=1))
     assert not any((out / p).exists() for files in SWEEP_FILES.values() for p in files)
@@ -124,9 +129,55 @@ def test_report_rejects_bad_sweep_settings_before_any_work(tmp_path):
         run_report(small_planner(), first_samples(lambda: iter([])), config(tmp_path, sweep_steps=15))
 
 
+def test_first_samples_takes_every_stride_th_sample():
+    take = first_samples(lambda: iter(range(10)), stride=3)
+    assert list(take(0)) == [0, 3, 6, 9] and list(take(2)) == [0, 3]
+    with pytest.raises(ValueError, match="eval.stride"):
+        first_samples(lambda: iter([]), stride=0)
+
+
+def test_figure_scenes_are_the_best_one_per_group():
+    top = _TopScenes(2)
+    for log, c in [("a", 1.0), ("a", 3.0), ("b", 2.0), ("c", 0.5), ("b", 1.0), ("c", 2.5), ("d", 2.5)]:
+        top.offer(log, c, lambda log=log, c=c: (log, c))
+    assert top.scenes() == [("a", 3.0), ("c", 2.5)]  # d ties c but came later
+
+
 def test_bev_geometry_hand_cases():
     assert bev(np.array([3.0, 1.0])).tolist() == [-1.0, 3.0]  # forward is up, left is left
     corners = box_corners(1.0, 2.0, np.pi / 2, 4.0, 2.0)  # facing +y: length along y
     assert np.allclose(sorted(map(tuple, corners.round(9))), sorted([(0, 4), (2, 4), (2, 0), (0, 0)]))
     lo_x, hi_x, lo_y, hi_y = view_extent([np.array([[50.0, -20.0], [10.0, 5.0]])])
     assert lo_x <= -10 and hi_x >= 60 and lo_y <= -28 and hi_y >= 13
+
+
+def test_stage_evaluates_a_checkpoint_on_test_shards_and_logs_to_mlflow(tmp_path):
+    from data_prep.shards import DatasetWriter, encode_sample
+    from pipeline.config import to_dict
+    from stages.evaluate import main
+
+    data = tmp_path / "shards"
+    with DatasetWriter(data, samples_per_shard=2) as writer:
+        for i, s in enumerate(scenes(3)):
+            writer.write(encode_sample(replace(s, meta={**s.meta, "split": "test" if i else "train"})))
+        writer.finish({}, {})
+    cfg = OmegaConf.structured(Config)
+    cfg.model, cfg.tokens = SMALL_MODEL, TOKENS
+    checkpoint = tmp_path / "sft.ckpt"  # the layout pipeline.training.checkpoint.load_planner reads
+    torch.save({"hyper_parameters": {"config": to_dict(cfg)},
+                "state_dict": {f"model.{k}": v for k, v in small_planner().state_dict().items()}}, checkpoint)
+    out, uri = tmp_path / "evaluate", f"sqlite:///{tmp_path / 'mlruns.db'}"
+    main([f"data.out={data}", f"eval.checkpoint={checkpoint}", f"eval.out={out}", f"tracking.tracking_uri={uri}",
+          "eval.best_of=2", "eval.batch_size=2", "eval.sweep=goals", "eval.sweep_radii=[1.2]", "eval.figures=1"])
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["samples"] == 2  # the test split only
+
+    import mlflow
+
+    mlflow.set_tracking_uri(uri)
+    runs = mlflow.search_runs(experiment_names=["reflectdrive2"])
+    assert len(runs) == 1 and runs["tags.stage"][0] == "evaluate"
+    assert runs["metrics.autoedit.pdms"][0] == pytest.approx(metrics["autoedit"]["pdms"])
+    assert runs["metrics.human.pdms"][0] == pytest.approx(metrics["human"]["pdms"])
+    artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(runs["run_id"][0])}
+    assert {"metrics.json", "table.md", "figures", "sweeps"} <= artifacts

@@ -13,6 +13,7 @@ proposals come from logits in which [MASK] is -inf.
 from __future__ import annotations
 
 import functools
+import math
 
 import torch
 
@@ -21,11 +22,12 @@ from pipeline.decode.steps import Step, StepResult
 from pipeline.tokens import ACTION_TOKENS, GOAL_POSITIONS
 
 
+assert GOAL_POSITIONS == (ACTION_TOKENS - 2, ACTION_TOKENS - 1), "the goal is the last waypoint (x8, y8)"
+
+
 def editable_positions(device: torch.device | str | None = None) -> torch.Tensor:
-    """(16,) bool: every position but the goal's."""
-    editable = torch.ones(ACTION_TOKENS, dtype=torch.bool, device=device)
-    editable[list(GOAL_POSITIONS)] = False
-    return editable
+    """(16,) bool: every position but the goal's (built on the device, no host-to-device copy)."""
+    return torch.arange(ACTION_TOKENS, device=device) < GOAL_POSITIONS[0]
 
 
 def check_threshold(threshold: float) -> None:
@@ -37,7 +39,7 @@ def autoedit_step(logits: torch.Tensor, tokens: torch.Tensor, threshold: float, 
     """One round on (R, 16) concrete tokens with their (R, 16, V) logits."""
     choice = choose_tokens(logits, sampling)
     current = torch.log_softmax(logits.float(), dim=-1).gather(-1, tokens[..., None])[..., 0]
-    low_confidence = current < torch.log(torch.tensor(threshold, device=tokens.device))
+    low_confidence = current < (math.log(threshold) if threshold > 0 else float("-inf"))
     commit = editable_positions(tokens.device) & low_confidence & (choice.tokens != tokens)
     return StepResult(torch.where(commit, choice.tokens, tokens), commit, choice.log_prob)
 

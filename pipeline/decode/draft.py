@@ -22,7 +22,7 @@ DRAFT_POSITIONS = ACTION_TOKENS - len(GOAL_POSITIONS)  # 14 masked at the start 
 def initial_tokens(goal_tokens: torch.Tensor, mask_id: int) -> torch.Tensor:
     """(R, 2) goal ids -> (R, 16): [MASK] everywhere but the goal positions."""
     x = torch.full((goal_tokens.shape[0], ACTION_TOKENS), mask_id, dtype=torch.long, device=goal_tokens.device)
-    x[:, list(GOAL_POSITIONS)] = goal_tokens
+    x[:, GOAL_POSITIONS[0] : GOAL_POSITIONS[-1] + 1] = goal_tokens
     return x
 
 

@@ -48,10 +48,9 @@ def nms(xy: torch.Tensor, order_scores: torch.Tensor, n_keep: int, radius: float
     a kept one closer than `radius`. n_keep argmax passes, no per-candidate loop and no host sync."""
     b, k, _ = xy.shape
     alive = torch.ones(b, k, dtype=torch.bool, device=xy.device)
-    neg_inf = torch.tensor(float("-inf"), dtype=order_scores.dtype, device=xy.device)
     kept, valid = [], []
     for _ in range(n_keep):
-        pick = torch.where(alive, order_scores, neg_inf).argmax(dim=1)  # (B,)
+        pick = order_scores.masked_fill(~alive, float("-inf")).argmax(dim=1)  # (B,)
         ok = alive.gather(1, pick[:, None])[:, 0]
         centre = xy.gather(1, pick[:, None, None].expand(b, 1, 2))  # (B, 1, 2)
         near = torch.linalg.vector_norm(xy - centre, dim=-1) < radius

@@ -21,7 +21,7 @@ from typing import Callable, Iterable
 from pipeline import viz
 from pipeline.config import Config
 from pipeline.decode.draft import DRAFT_POSITIONS
-from pipeline.decode.evaluation import SWEEPS, evaluate, markdown_table, sweep_draft_edit, sweep_goals
+from pipeline.decode.evaluation import SWEEPS, evaluate, sweep_draft_edit, sweep_goals, table
 from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.model.planner import Planner
 from pipeline.scene import Sample
@@ -61,12 +61,12 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg: Config,
                progress: Callable[[int], None] | None = None) -> Report:
     """Evaluate, sweep and write everything under cfg.eval.out. `samples(n)` yields the first n test samples
-    (0: all); `progress(n)` is told each time the evaluation has scored n more."""
+    (0: all; see first_samples); `progress(n)` is told each time the evaluation has scored n more."""
     ev, out = cfg.eval, Path(cfg.eval.out)
     sweeps = sweeps_to_run(ev)
     result = evaluate(planner, samples(int(ev.max_samples)), cfg, progress)
     summary = result.summary()
-    report = Report(summary, markdown_table(summary, ev.label, int(ev.best_of)))
+    report = Report(summary, table(summary, ev.label, int(ev.best_of)))
     atomic_write_json(out / "metrics.json", summary)
     atomic_write_bytes(out / "table.md", report.table.encode())
     report.files += [out / "metrics.json", out / "table.md"]
@@ -74,12 +74,14 @@ def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg
                 f"Goal hypotheses (final plans, opacity = PDMS); the {len(result.goal_figures)} test scenes "
                 "with the widest PDMS spread over goals"),
                ("figures/autoedit.png", result.edit_figures, viz.autoedit_panel,
-                "AutoEdit: drafts semi-transparent, final plans solid, PDMS draft\u2192final; the "
+                "AutoEdit: drafts semi-transparent, final plans solid (PDMS draft \u2192 final); the "
                 f"{len(result.edit_figures)} test scenes AutoEdit changed most")]
     for name, scenes, panel, title in figures:
-        if scenes:
-            viz.save_figure(viz.scene_grid(scenes, panel, title), out / name)
-            report.files.append(out / name)
+        if not scenes:  # eval.figures = 0: no figure, and no previous run's figure either
+            (out / name).unlink(missing_ok=True)
+            continue
+        viz.save_figure(viz.scene_grid(scenes, panel, title), out / name)
+        report.files.append(out / name)
 
     n_sweep = int(ev.sweep_samples) or int(ev.max_samples)
     for name in SWEEP_FILES:
@@ -101,6 +103,8 @@ def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg
     return report
 
 
-def first_samples(source: Callable[[], Iterable[Sample]]) -> Callable[[int], Iterable[Sample]]:
-    """n -> the first n samples of a fresh pass over source() (0: all of them)."""
-    return lambda n: itertools.islice(source(), n or None)
+def first_samples(source: Callable[[], Iterable[Sample]], stride: int = 1) -> Callable[[int], Iterable[Sample]]:
+    """n -> the first n of every stride-th sample of a fresh pass over source() (0: all of them)."""
+    if stride < 1:
+        raise ValueError(f"eval.stride: expected >= 1, got {stride}")
+    return lambda n: itertools.islice(itertools.islice(source(), 0, None, stride), n or None)

@@ -65,6 +65,8 @@ def run_steps(planner: Planner, cache: PromptCache, tokens: torch.Tensor, steps:
               temperature: float) -> Rollout:
     """Apply `steps` to (R, 16) tokens, row r reading prompt row r of `cache` (one row per action row: select
     the fan-out once with cache.select). No host sync inside the loop."""
+    if not steps:
+        raise ValueError("run_steps: expected at least one step")
     states, changed, log_probs = [tokens], [], []
     for step in steps:
         if step.phase not in PHASES:
@@ -74,15 +76,9 @@ def run_steps(planner: Planner, cache: PromptCache, tokens: torch.Tensor, steps:
         log_probs.append(torch.where(result.committed, result.log_prob, torch.zeros_like(result.log_prob)))
         tokens = result.tokens
         states.append(tokens)
-    r, device = tokens.shape[0], tokens.device
-    empty = lambda dtype: torch.zeros(r, 0, tokens.shape[1], dtype=dtype, device=device)  # noqa: E731
-    return Rollout(
-        states=torch.stack(states, dim=1),
-        phases=tuple(s.phase for s in steps),
-        changed=torch.stack(changed, dim=1) if steps else empty(torch.bool),
-        log_probs=torch.stack(log_probs, dim=1) if steps else empty(torch.float32),
-        temperature=float(temperature),
-    )
+    return Rollout(states=torch.stack(states, dim=1), phases=tuple(s.phase for s in steps),
+                   changed=torch.stack(changed, dim=1), log_probs=torch.stack(log_probs, dim=1),
+                   temperature=float(temperature))
 
 
 def replay_log_probs(planner: Planner, cache: PromptCache, rollout: Rollout, rows: torch.Tensor | None = None,
@@ -92,8 +88,6 @@ def replay_log_probs(planner: Planner, cache: PromptCache, rollout: Rollout, row
     whatever grad mode the caller is in; with the rollout's own model and temperature it reproduces
     rollout.log_probs."""
     r, s = rollout.changed.shape[:2]
-    if s == 0:
-        return rollout.log_probs
     rows = torch.arange(r, device=rollout.states.device) if rows is None else rows
     inputs = rollout.states[:, :-1].flatten(0, 1)  # (R * S, 16), row-major: row r's steps together
     logits = planner.action_logits(cache, inputs, rows.repeat_interleave(s))

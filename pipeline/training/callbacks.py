@@ -30,7 +30,8 @@ class LossCurve(L.Callback):
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
         values = torch.stack([outputs["terms"][t] for t in self.terms]).float().cpu().tolist()
-        self.rows.append([trainer.global_step, *values])  # global_step counts this step already: 1-based
+        # the step's index, 0-based like Lightning's logger steps (global_step already counts this step)
+        self.rows.append([trainer.global_step - 1, *values])
 
     def state_dict(self) -> dict:
         return {"terms": self.terms, "rows": self.rows}

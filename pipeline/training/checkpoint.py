@@ -50,8 +50,8 @@ def checkpoint_config(ckpt: dict, source: str = "checkpoint") -> Config:
     return config_from_dict(ckpt["hyper_parameters"]["config"], f"{source}: hyper_parameters.config")
 
 
-def load_planner(path: str | Path, map_location: Any = "cpu") -> tuple[Planner, Config]:
-    """The trained planner (eval mode, on `map_location`) and the config it was trained with."""
+def load_planner(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[Planner, Config]:
+    """The trained planner (eval mode, on the device `map_location`) and the config it was trained with."""
     ckpt = read_checkpoint(path, map_location)
     cfg = checkpoint_config(ckpt, str(path))
     planner = build_planner(cfg)

@@ -10,13 +10,14 @@ from __future__ import annotations
 import math
 
 import lightning.pytorch as L
+import torch
 from torch.utils.data import DataLoader
 
 from data_prep.errors import DataError
 from data_prep.shards import MANIFEST, join_location
 from data_prep.stream import shard_urls
 from pipeline.config import Config, ConfigError
-from pipeline.training.batches import DropSkips, SplitBatches, TrainBatches, unbatched
+from pipeline.training.batches import Batch, DropSkips, SplitBatches, TrainBatches, unbatched
 
 
 class SFTDataModule(L.LightningDataModule):
@@ -59,3 +60,6 @@ class SFTDataModule(L.LightningDataModule):
         # more workers than this rank's shards would only sit idle
         workers = min(self.cfg.train.num_workers, math.ceil(self._val_shards / self._world()))
         return DataLoader(dataset, batch_size=None, num_workers=workers, collate_fn=unbatched)
+
+    def transfer_batch_to_device(self, batch: Batch, device: torch.device, dataloader_idx: int) -> Batch:
+        return batch.to(device)  # a frozen dataclass, which Lightning's generic mover cannot rebuild

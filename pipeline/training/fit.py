@@ -48,8 +48,8 @@ def check_train_config(t: TrainConfig) -> None:
     for name, value in positive.items():
         if not value > 0:
             raise ConfigError(f"train.{name}: expected a positive value, got {value}")
-    for name in ("warmup_steps", "checkpoint_every", "val_every", "val_batches", "num_workers", "weight_decay",
-                 "gradient_clip_val", "shuffle_buffer"):
+    for name in ("warmup_steps", "checkpoint_every", "val_every", "val_batches", "num_workers", "torch_threads",
+                 "weight_decay", "gradient_clip_val", "shuffle_buffer"):
         if getattr(t, name) < 0:
             raise ConfigError(f"train.{name}: expected >= 0, got {getattr(t, name)}")
     if not 0.0 <= t.min_lr_ratio <= 1.0:
@@ -87,7 +87,7 @@ def _check_resume(cfg: Config, path: Path, content_hash: str) -> dict:
 def _clear_previous(out: Path) -> None:
     """A fresh run replaces the step checkpoints of an earlier run in the same folder."""
     for old in (out / "checkpoints").glob("step-*.ckpt"):
-        old.unlink()
+        old.unlink(missing_ok=True)  # under DDP every rank runs this
 
 
 def make_trainer(cfg: Config, callbacks: Sequence[L.Callback], logger) -> L.Trainer:
@@ -108,8 +108,9 @@ def _finite(values: dict) -> dict:
 
 
 def train_sft(cfg: Config, *, tracking: bool = True, callbacks: Sequence[L.Callback] = ()) -> SFTResult:
-    """Train (or resume), validate on the test split, write out/metrics.json and out/loss_curve.csv. With
-    `tracking`, everything goes to MLflow too. `callbacks` are added after the run's own."""
+    """Train (or resume), validate on the whole test split, write out/metrics.json and out/loss_curve.csv.
+    With `tracking`, everything goes to MLflow too. `callbacks` are added after the run's own. A test metric
+    without any data (NaN: e.g. the field loss when no test sample has drivable area on the grid) is left out."""
     check_train_config(cfg.train)
     out = Path(cfg.train.out)
     manifest = read_manifest(cfg.data.out)
@@ -118,6 +119,8 @@ def train_sft(cfg: Config, *, tracking: bool = True, callbacks: Sequence[L.Callb
     info = _check_resume(cfg, resume, data["content_hash"]) if resume else {}
     if resume is None:
         _clear_previous(out)
+    if cfg.train.torch_threads:
+        torch.set_num_threads(cfg.train.torch_threads)
     if torch.cuda.is_available():
         torch.set_float32_matmul_precision("high")  # TF32 matmuls on tensor cores
 

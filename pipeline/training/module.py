@@ -55,9 +55,6 @@ class PlannerModule(L.LightningModule):
     def _generator(self, stream: str, step: int) -> torch.Generator:
         return torch.Generator(self.device).manual_seed(step_seed(self.cfg.train.seed, stream, step, self.global_rank))
 
-    def transfer_batch_to_device(self, batch: Batch, device: torch.device, dataloader_idx: int) -> Batch:
-        return batch.to(device)
-
     # --- training ---------------------------------------------------------------------------------------------
     def on_train_batch_start(self, batch: Batch, batch_idx: int) -> None:
         torch.manual_seed(step_seed(self.cfg.train.seed, "dropout", self.global_step, self.global_rank))
@@ -113,6 +110,7 @@ class PlannerModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         # MeanMetric.compute reduces over all ranks (sums of values and weights): every rank computes every
         # metric, in the same order. A metric without any update (no drivable cell anywhere) comes out NaN.
-        self.log_dict({f"val/{n}": m.compute() for n, m in self.val_means.items()}, sync_dist=False)
+        # (sync_dist then averages equal values: it only keeps Lightning from warning about unsynced logs)
+        self.log_dict({f"val/{n}": m.compute() for n, m in self.val_means.items()}, sync_dist=True)
         for m in self.val_means.values():
             m.reset()

@@ -1,0 +1,125 @@
+"""Planning latency per frame: decision - draft - reflect for one scene, for N_g = 1 and N_g = 6 goals.
+
+One frame = the prompt inputs already batched on the device -> prompt encoding (once) -> the goal pass ->
+top-k + NMS -> S_draft drafting steps -> K AutoEdit rounds -> poses. Greedy, decode settings from params.yaml
+(S_draft, K, top_k, NMS radius) unless overridden. Random weights: the work per frame does not depend on them
+(a fixed number of steps, no early exit). Reported: median and p90 wall time over the timed frames after a
+warm-up, and the median of each part: the prompt encoding, the goal pass with NMS, one action step over the
+frame's N_g rows.
+
+Measured with 1 torch thread and with torch's default thread count. Run:
+.venv/bin/python benchmarks/bench_planning.py [--frames N] [key=value ...]  -> prints, writes
+outputs/benchmarks/planning.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.config import load_config
+from pipeline.decode.evaluation import decode_config
+from pipeline.decode.goals import propose_goals
+from pipeline.decode.plan import plan_cached
+from pipeline.decode.policy import Sampling
+from pipeline.io import atomic_write_json
+from pipeline.model.inputs import EGO_FEATURES, PlannerInputs
+from pipeline.model.planner import build_planner
+from pipeline.tokens import ACTION_TOKENS
+
+OUT = Path(__file__).resolve().parent.parent / "outputs" / "benchmarks" / "planning.json"
+
+
+def frame_inputs(spec, seed: int = 0) -> PlannerInputs:
+    g = torch.Generator().manual_seed(seed)
+    return PlannerInputs(
+        cameras=torch.randint(0, 256, (1, 2, 3, spec.image_height, spec.image_width, 3), generator=g,
+                              dtype=torch.uint8),
+        instruction=torch.randint(2, 20, (1, spec.instruction_tokens), generator=g),
+        ego=torch.randn(1, 4, EGO_FEATURES, generator=g))
+
+
+def timed_ms(fn, frames: int, warmup: int) -> np.ndarray:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(frames):
+        start = time.perf_counter()
+        fn()
+        out.append(1e3 * (time.perf_counter() - start))
+    return np.asarray(out)
+
+
+def measure(planner, inputs, cfg, frames: int, warmup: int) -> dict:
+    """Frame latency and its parts for N_g = 1 and 6 at the current torch thread count."""
+    out = {}
+    with torch.no_grad():
+        cache = planner.encode_prompt(inputs)
+        for n_goals in (1, 6):
+            decode = decode_config(cfg.decode, n_goals=n_goals, greedy=True)
+            rows = torch.zeros(n_goals, dtype=torch.long)
+            tokens = torch.full((n_goals, ACTION_TOKENS), planner.tokenizer.mask_id)
+
+            def frame() -> None:
+                plans = plan_cached(planner, planner.encode_prompt(inputs), decode)
+                planner.tokenizer.to_poses(plans.final_tokens)
+
+            def goals() -> None:
+                propose_goals(planner.goal_log_posterior(cache), planner.tokenizer, n_goals, int(decode.top_k),
+                              float(decode.nms_radius_m), Sampling())
+
+            total = timed_ms(frame, frames, warmup)
+            out[f"n_goals_{n_goals}"] = {
+                "frame_ms_median": float(np.median(total)),
+                "frame_ms_p90": float(np.percentile(total, 90)),
+                "prompt_ms_median": float(np.median(timed_ms(lambda: planner.encode_prompt(inputs), frames, warmup))),
+                "goals_ms_median": float(np.median(timed_ms(goals, frames, warmup))),
+                "action_step_ms_median": float(np.median(timed_ms(
+                    lambda: planner.action_logits(cache, tokens, rows), frames, warmup))),
+                "action_steps": int(decode.s_draft) + int(decode.k_edit),
+            }
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=50)
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("overrides", nargs="*", help="config key=value overrides, e.g. decode.k_edit=3")
+    args = parser.parse_args()
+    cfg = load_config(args.overrides)
+    torch.manual_seed(0)
+    planner = build_planner(cfg).eval()
+    inputs = frame_inputs(planner.spec)
+    default_threads = torch.get_num_threads()
+    results = {}
+    for threads in sorted({1, default_threads}):
+        torch.set_num_threads(threads)
+        results[f"threads_{threads}"] = r = measure(planner, inputs, cfg, args.frames, args.warmup)
+        for key, m in r.items():
+            print(f"{threads} thread(s), {key}: {m['frame_ms_median']:.1f} ms/frame (p90 {m['frame_ms_p90']:.1f}); "
+                  f"prompt {m['prompt_ms_median']:.1f}, goal pass + NMS {m['goals_ms_median']:.1f}, one action "
+                  f"step {m['action_step_ms_median']:.1f} ms x {m['action_steps']}")
+    report = {
+        "model": cfg.model.size,
+        "parameters": sum(p.numel() for p in planner.parameters()),
+        "prompt_tokens": planner.spec.prompt_length,
+        "decode": {"s_draft": int(cfg.decode.s_draft), "k_edit": int(cfg.decode.k_edit),
+                   "top_k": int(cfg.decode.top_k), "nms_radius_m": float(cfg.decode.nms_radius_m)},
+        "frames_timed": args.frames,
+        "machine": {"cpu": platform.machine(), "cores": os.cpu_count(), "load_average_1m": os.getloadavg()[0],
+                    "torch": torch.__version__},
+        **results,
+    }
+    atomic_write_json(OUT, report)
+    print(f"-> {OUT}")
+
+
+if __name__ == "__main__":
+    main()

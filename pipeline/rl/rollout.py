@@ -1,0 +1,124 @@
+"""Composed rollouts for RL (paper §4.4, eq. 15), through pipeline.decode's recorded decision-draft-reflect loop.
+
+Per scene: N_g = rl.n_goals goals by top-k + NMS sampled from the goal posterior, I = rl.drafts_per_goal drafts
+per goal, each drafted in decode.s_draft sampled steps and followed by decode.k_edit sampled AutoEdit rounds,
+all sampled at rl.temperature. The decoder's record holds every state x^0 ... x^(S_draft + S_edit), each step's
+phase, the changed positions and log pi_old of every committed token; rows are scene-major, then goal, then
+draft, so scene b's group is rows [b * G, (b + 1) * G).
+
+The decoder's x^0 already holds the goal tokens. With rl.credit_goal the decision becomes transition 0 of what
+the objective credits: from the fully masked block (the state the goal posterior is read from) to x^0, changing
+the two goal positions, with log pi(goal) = log pi_T(x8) + log pi_T(y8) of that pass at the rollout temperature.
+The sampler draws the first goal from exactly this tempered posterior restricted to its top_k pool (the later
+ones without replacement and after NMS), so it is the drawing probability up to that truncation, and the
+ratio pi_theta / pi_old is like for like. Without it, nothing credits the goal, although nearly all of a
+group's reward spread lies between its goals (drafts of one goal score alike): the advantage then lands on
+tokens that cannot change what it measures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from pipeline.config import Config, DecodeConfig
+from pipeline.decode.evaluation import decode_config
+from pipeline.decode.plan import Plans, plan
+from pipeline.decode.policy import policy_log_probs
+from pipeline.decode.steps import Rollout, replay_log_probs
+from pipeline.model.inputs import PlannerInputs, inputs_from_samples
+from pipeline.model.kv import PromptCache
+from pipeline.model.planner import Planner
+from pipeline.rl.objective import GOAL_PHASE
+from pipeline.scene import Sample
+from pipeline.tokens import GOAL_POSITIONS
+
+
+@dataclass(frozen=True)
+class Rollouts:
+    samples: tuple[Sample, ...]  # the B scenes
+    inputs: PlannerInputs  # their prompt inputs, on the planner's device
+    plans: Plans  # B * G recorded rollouts
+
+    @property
+    def record(self) -> Rollout:
+        return self.plans.rollout
+
+    @property
+    def n_scenes(self) -> int:
+        return len(self.samples)
+
+    @property
+    def group_size(self) -> int:
+        return self.plans.goals.n_goals * self.plans.drafts_per_goal
+
+    def final_poses(self, planner: Planner) -> np.ndarray:
+        """(B, G, 8, 3) float64 ego-frame poses of the post-AutoEdit trajectories: what the reward scores."""
+        poses = planner.tokenizer.to_poses(self.record.final).double().cpu().numpy()
+        return poses.reshape(self.n_scenes, self.group_size, *poses.shape[1:])
+
+    def reward_batch(self, planner: Planner) -> list[tuple[Sample, np.ndarray]]:
+        """One (scene, its G candidates) entry per scene, for a RewardPool."""
+        return list(zip(self.samples, self.final_poses(planner)))
+
+    def transitions(self, credit_goal: bool) -> tuple[torch.Tensor, tuple[str, ...]]:
+        """What the objective credits: (changed (R, S', 16), phases (S',)), the decoder's steps preceded, with
+        credit_goal, by the goal step (its two goal positions changed)."""
+        record = self.record
+        if not credit_goal:
+            return record.changed, record.phases
+        goal = torch.zeros_like(record.changed[:, :1])
+        goal[..., list(GOAL_POSITIONS)] = True
+        return torch.cat([goal, record.changed], dim=1), (GOAL_PHASE, *record.phases)
+
+    def edit_tokens(self) -> torch.Tensor:
+        """(R,) tokens each rollout's AutoEdit rounds rewrote (counting a position once per round)."""
+        return self.record.changed[:, self.record.in_phase("edit")].sum(dim=(1, 2))
+
+
+def rollout_decode_config(cfg: Config) -> DecodeConfig:
+    """cfg.decode with N_g = rl.n_goals and sampling at rl.temperature: the policy whose transitions RL credits."""
+    if cfg.rl.n_goals < 1 or cfg.rl.drafts_per_goal < 1:
+        raise ValueError(f"rl.n_goals / rl.drafts_per_goal: expected >= 1, got {cfg.rl.n_goals}, "
+                         f"{cfg.rl.drafts_per_goal}")
+    return decode_config(cfg.decode, n_goals=int(cfg.rl.n_goals), greedy=False,
+                         temperature=float(cfg.rl.temperature))
+
+
+def sample_rollouts(planner: Planner, samples: Sequence[Sample], cfg: Config,
+                    generator: torch.Generator | None = None) -> Rollouts:
+    """G = rl.n_goals * rl.drafts_per_goal sampled composed rollouts per scene with the planner as pi_old.
+    `generator` (on the planner's device) drives every sampled step; the same state gives the same rollouts."""
+    device = next(planner.parameters()).device
+    inputs = inputs_from_samples(samples, planner.spec).to(device)
+    plans = plan(planner, inputs, rollout_decode_config(cfg), drafts_per_goal=int(cfg.rl.drafts_per_goal),
+                 generator=generator)
+    return Rollouts(tuple(samples), inputs, plans)
+
+
+def goal_log_probs(planner: Planner, cache: PromptCache, rollouts: Rollouts) -> torch.Tensor:
+    """(R, 1, 16) log pi_T of each row's goal tokens from the fully masked block (0 at the other positions): one
+    action pass per scene, shared by its G rows."""
+    record = rollouts.record
+    masked = torch.full((rollouts.n_scenes, record.states.shape[-1]), planner.tokenizer.mask_id,
+                        dtype=torch.long, device=record.states.device)
+    logp = policy_log_probs(planner.action_logits(cache, masked), record.temperature)
+    taken = logp.index_select(0, rollouts.plans.rows).gather(-1, record.states[:, 0, :, None])[..., 0]
+    goal = torch.zeros_like(taken, dtype=torch.bool)
+    goal[:, list(GOAL_POSITIONS)] = True
+    return torch.where(goal, taken, torch.zeros_like(taken))[:, None]
+
+
+def transition_log_probs(planner: Planner, rollouts: Rollouts, credit_goal: bool = False) -> torch.Tensor:
+    """(R, S', 16) log pi(x^(s+1)_p | x^s) under `planner` for every transition of rollouts.transitions
+    (0 where nothing changed), at the rollouts' temperature: the prompt encoded once, every recorded state
+    replayed in one action pass (and the fully masked block in one more with credit_goal). Differentiable when
+    called with gradients on."""
+    cache = planner.encode_prompt(rollouts.inputs)
+    steps = replay_log_probs(planner, cache, rollouts.record, rollouts.plans.rows)
+    if not credit_goal:
+        return steps
+    return torch.cat([goal_log_probs(planner, cache, rollouts), steps], dim=1)

@@ -1,0 +1,385 @@
+"""The RL stage: composed-rollout policy optimisation of an SFT planner against PDMS (paper §3.4, §4.4).
+
+One step:
+1. rollouts: rl.scenes_per_step train scenes, G = rl.n_goals x rl.drafts_per_goal sampled composed rollouts
+   each (pipeline.rl.rollout), with the current policy as pi_old;
+2. rewards: the PDMS of each final post-edit trajectory from the reward workers (RewardPool), awaited in a
+   background thread while the frozen reference (the SFT checkpoint) scores the same transitions;
+3. A_g = R_g - group mean, then rl.inner_steps AdamW updates of eq. 2 (pipeline.rl.objective) on the batch.
+   pi_old's log-probabilities are the first update's own, detached, so that pass runs at ratio exactly 1.
+
+The policy stays in eval mode (no dropout): pi_theta is then the very function the rollouts were drawn from.
+Scene order and step k's sampling are functions of (rl.seed, k), and the checkpoint holds the weights, the
+optimizer and the step history, so a resumed run continues the same sequence. Before the first step and after
+the last, the first rl.eval_samples test scenes are planned greedily and scored by the evaluation stage's code.
+
+    python -m stages.rl [key=value ...]       (or pipeline.rl.train.main(argv), which cluster/rl_entry.py calls)
+
+Writes rl.out/last.ckpt (a planner checkpoint that pipeline.training.checkpoint.load_planner and
+stages.evaluate read), rl.out/metrics.json and rl.out/steps.csv; logs params, per-step metrics and both test
+evaluations to MLflow.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import csv
+import io
+import itertools
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Iterator, Protocol
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from data_prep import shards
+from data_prep.errors import DataError
+from data_prep.stream import training_stream
+from pipeline.config import Config, flat_params, to_dict
+from pipeline.decode.evaluation import evaluate, resolve_device
+from pipeline.io import atomic_write_bytes, atomic_write_json
+from pipeline.model.planner import Planner
+from pipeline.rl.objective import clipped_objective, credited_transitions, group_advantages
+from pipeline.rl.rollout import Rollouts, sample_rollouts, transition_log_probs
+from pipeline.scene import Sample
+from pipeline.training.checkpoint import load_planner, read_checkpoint
+
+RL_STATE = "rl_state"
+CHECKPOINT = "last.ckpt"
+# Settings that decide what a step computes: a resumed run must share them (rl.steps may grow).
+RESUME_KEYS = ("data.out", "decode", "rl.n_goals", "rl.drafts_per_goal", "rl.temperature", "rl.scenes_per_step",
+               "rl.seed", "rl.shuffle_buffer", "rl.credit_edit", "rl.credit_goal", "rl.clip_eps", "rl.lambda_kl", "rl.inner_steps",
+               "rl.lr", "rl.weight_decay", "rl.grad_clip")
+CURVE_COLUMNS = ("step", "reward_mean", "reward_group_std", "kl", "clip_fraction", "edit_tokens")
+
+
+class RewardSource(Protocol):
+    """What the trainer asks for rewards: RewardPool, or any object with the same `score`."""
+
+    def score(self, batch: list[tuple[Sample, np.ndarray]]) -> list[dict[str, np.ndarray]]: ...
+
+
+# --- data and randomness ---------------------------------------------------------------------------------------
+
+
+def train_scenes(location: str, seed: int, shuffle_buffer: int, skip: int = 0) -> Iterator[Sample]:
+    """The train split as an endless shuffled stream (each pass a new epoch order), after `skip` samples."""
+    stream = training_stream(location, "train", shuffle=True, shuffle_buffer=shuffle_buffer, seed=seed)
+
+    def epochs() -> Iterator[Sample]:
+        for epoch in itertools.count():
+            n = 0
+            for sample in stream:
+                n += 1
+                yield sample
+            if n == 0:
+                raise ValueError(f"{location}: the train split yielded no samples (epoch {epoch})")
+
+    return itertools.islice(epochs(), skip, None)
+
+
+def step_generator(seed: int, step: int, device: torch.device) -> torch.Generator:
+    """The generator of step `step`'s rollout sampling: a function of (seed, step) only."""
+    state = np.random.SeedSequence([seed, step]).generate_state(2, np.uint32)
+    return torch.Generator(device).manual_seed((int(state[0]) << 31) ^ int(state[1]))
+
+
+# --- one step --------------------------------------------------------------------------------------------------
+
+
+def rewards_of(results: list[dict[str, np.ndarray]], rollouts: Rollouts) -> dict[str, np.ndarray]:
+    """The reward source's answers -> (B, G) arrays per score key; "pdms" is the reward."""
+    if len(results) != rollouts.n_scenes or any("pdms" not in r for r in results):
+        raise ValueError(f"rewards: expected one dict with a 'pdms' array per scene ({rollouts.n_scenes}), got "
+                         f"{len(results)} with keys {sorted({k for r in results for k in r})}")
+    keys = set.intersection(*(set(r) for r in results))
+    return {k: np.stack([np.asarray(r[k], dtype=np.float64) for r in results]) for k in sorted(keys)}
+
+
+def rl_step(policy: Planner, reference: Planner | None, optimizer: torch.optim.Optimizer, samples: list[Sample],
+            cfg: Config, rewards: RewardSource, background: concurrent.futures.Executor,
+            generator: torch.Generator) -> dict[str, float]:
+    """Rollouts, rewards, inner_steps updates; -> the step's metrics."""
+    rl = cfg.rl
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        rollouts = sample_rollouts(policy, samples, cfg, generator)
+    pending = background.submit(rewards.score, rollouts.reward_batch(policy))
+    t1 = time.perf_counter()
+    ref_log_prob = None
+    if reference is not None:
+        with torch.no_grad():
+            ref_log_prob = transition_log_probs(reference, rollouts, bool(rl.credit_goal))
+    t2 = time.perf_counter()
+    scores = rewards_of(pending.result(), rollouts)
+    t3 = time.perf_counter()
+
+    record = rollouts.record
+    reward = torch.as_tensor(scores["pdms"], dtype=torch.float32, device=record.states.device)
+    advantages = group_advantages(reward).flatten()
+    credit = credited_transitions(*rollouts.transitions(bool(rl.credit_goal)), bool(rl.credit_edit))
+    inner = optimise(policy, optimizer, rollouts, advantages, credit, ref_log_prob, cfg)
+    t4 = time.perf_counter()
+
+    pdms = scores["pdms"]
+    later = inner[1:]  # the first update runs at ratio 1: its clip fraction is 0 by construction
+    metrics = {
+        "reward_mean": float(pdms.mean()),
+        "reward_std": float(pdms.std()),
+        "reward_group_std": float(pdms.std(axis=1).mean()),
+        "reward_best_of_group": float(pdms.max(axis=1).mean()),
+        "reward_zero_spread_share": float((np.ptp(pdms, axis=1) == 0).mean()),
+        **{f"reward_{k}": float(v.mean()) for k, v in scores.items() if k != "pdms"},
+        "loss": float(np.mean([t["loss"] for t in inner])),
+        "policy_loss": float(np.mean([t["policy"] for t in inner])),
+        "kl": float(np.mean([t["kl"] for t in inner])),
+        "clip_fraction": float(np.mean([t["clip_fraction"] for t in later])) if later else 0.0,
+        "ratio_min": min(t["ratio_min"] for t in inner),
+        "ratio_max": max(t["ratio_max"] for t in inner),
+        "grad_norm": float(np.mean([t["grad_norm"] for t in inner])),
+        "credited_tokens": inner[0]["credited"] / record.states.shape[0],
+        "edit_tokens": float(rollouts.edit_tokens().float().mean()),
+        "goals_valid": float(rollouts.plans.goals.valid.float().sum(1).mean()),
+        "replay_error": inner[0]["replay_error"],
+        "time_rollout_s": t1 - t0,
+        "time_reference_s": t2 - t1,
+        "time_reward_wait_s": t3 - t2,
+        "time_update_s": t4 - t3,
+        "time_step_s": t4 - t0,
+    }
+    metrics["reward_wait_share"] = metrics["time_reward_wait_s"] / metrics["time_step_s"]
+    return metrics
+
+
+def optimise(policy: Planner, optimizer: torch.optim.Optimizer, rollouts: Rollouts, advantages: torch.Tensor,
+             credit: torch.Tensor, ref_log_prob: torch.Tensor | None, cfg: Config) -> list[dict[str, float]]:
+    """rl.inner_steps AdamW steps on eq. 2 over one batch of rollouts; -> each step's objective terms. pi_old's
+    log-probabilities are the first pass's own, detached (that pass runs at ratio 1); `replay_error` is how far
+    they are from the ones the decoder recorded while sampling (float rounding only)."""
+    rl = cfg.rl
+    params = [p for p in policy.parameters() if p.requires_grad]
+    old_log_prob, inner = None, []
+    for _ in range(int(rl.inner_steps)):
+        log_prob = transition_log_probs(policy, rollouts, bool(rl.credit_goal))
+        if old_log_prob is None:
+            old_log_prob = log_prob.detach()
+            recorded = rollouts.record.log_probs  # the decoder's steps: the last S transitions
+            replay_error = float((old_log_prob[:, -recorded.shape[1]:] - recorded).abs().max())
+        terms = clipped_objective(log_prob, old_log_prob, advantages, credit, float(rl.clip_eps), ref_log_prob,
+                                  float(rl.lambda_kl))
+        optimizer.zero_grad(set_to_none=True)
+        terms.loss.backward()
+        if rl.grad_clip > 0:
+            norm = torch.nn.utils.clip_grad_norm_(params, float(rl.grad_clip))
+        else:
+            norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
+        optimizer.step()
+        inner.append({**terms.detached(), "grad_norm": float(norm), "replay_error": replay_error})
+    return inner
+
+
+# --- test-split evaluation -----------------------------------------------------------------------------------
+
+
+def test_split_pdms(planner: Planner, cfg: Config) -> dict:
+    """The evaluation stage's summary (means x100 per method) on the first rl.eval_samples test scenes (0: all),
+    greedy decode with eval.best_of goals, no figures."""
+    n = int(cfg.rl.eval_samples)
+    samples = itertools.islice(shards.read_samples(cfg.data.out, "test"), n or None)
+    eval_cfg = OmegaConf.merge(cfg, {"eval": {"figures": 0}})
+    return evaluate(planner, samples, eval_cfg).summary()
+
+
+def _test_metrics(summary: dict, when: str) -> dict[str, float]:
+    return {f"test_{when}/{method}/{m}": float(v) for method, per in summary.items() if isinstance(per, dict)
+            for m, v in per.items()}
+
+
+# --- checkpoints -----------------------------------------------------------------------------------------------
+
+
+def resume_path(cfg: Config) -> Path | None:
+    resume = cfg.rl.resume
+    if not resume:
+        return None
+    path = Path(cfg.rl.out) / CHECKPOINT if resume == "last" else Path(resume)
+    if not path.is_file():
+        raise FileNotFoundError(f"rl.resume={resume}: no checkpoint at {path}")
+    return path
+
+
+def resume_settings(cfg: Config) -> dict:
+    flat = flat_params(cfg)
+    return {k: v for k, v in flat.items() if any(k == key or k.startswith(key + ".") for key in RESUME_KEYS)}
+
+
+def check_resumable(saved: dict, cfg: Config, path: Path) -> None:
+    current = resume_settings(cfg)
+    for key in sorted(set(saved) | set(current)):
+        if saved.get(key) != current.get(key):
+            raise ValueError(f"{path}: the run was made with {key}={saved.get(key)!r}, this one has "
+                             f"{current.get(key)!r}; a resumed run must compute the same steps")
+
+
+def save_checkpoint(path: Path, policy: Planner, optimizer: torch.optim.Optimizer, config: dict,
+                    state: dict) -> None:
+    """A planner checkpoint in the SFT layout (hyper_parameters.config, state_dict under `model.`), so that
+    load_planner and the evaluation stage read it, plus the RL state under `rl_state`."""
+    buf = io.BytesIO()
+    torch.save({"hyper_parameters": {"config": config},
+                "state_dict": {f"model.{k}": v for k, v in policy.state_dict().items()},
+                RL_STATE: {**state, "optimizer": optimizer.state_dict()}}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_curve(path: Path, history: list[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(CURVE_COLUMNS), extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows({**h, "step": i + 1} for i, h in enumerate(history))
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
+# --- the run ---------------------------------------------------------------------------------------------------
+
+
+def check_settings(cfg: Config) -> None:
+    rl = cfg.rl
+    for name, ok, expected in [
+        ("steps", rl.steps >= 0, ">= 0"), ("scenes_per_step", rl.scenes_per_step >= 1, ">= 1"),
+        ("inner_steps", rl.inner_steps >= 1, ">= 1"), ("lr", rl.lr > 0, "> 0"),
+        ("clip_eps", rl.clip_eps > 0, "> 0"), ("lambda_kl", rl.lambda_kl >= 0, ">= 0"),
+        ("grad_clip", rl.grad_clip >= 0, ">= 0"), ("weight_decay", rl.weight_decay >= 0, ">= 0"),
+        ("checkpoint_every", rl.checkpoint_every >= 1, ">= 1"), ("eval_samples", rl.eval_samples >= 0, ">= 0"),
+        ("shuffle_buffer", rl.shuffle_buffer >= 1, ">= 1"), ("torch_threads", rl.torch_threads >= 0, ">= 0"),
+    ]:
+        if not ok:
+            raise ValueError(f"rl.{name}={getattr(rl, name)}: expected {expected}")
+
+
+def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = False) -> dict:
+    """Run (or resume) the RL stage; -> the summary written to rl.out/metrics.json. `rewards` replaces the
+    RewardPool of cfg.rl's Ray workers (tests, in-process scoring)."""
+    import mlflow
+
+    from pipeline.rl.rewards import RewardPool
+    from pipeline.tracking import start_run
+
+    check_settings(cfg)
+    rl, out = cfg.rl, Path(cfg.rl.out)
+    device = resolve_device(rl.device)
+    resume = resume_path(cfg)
+    state = read_checkpoint(resume, "cpu")[RL_STATE] if resume else {}
+    if resume:
+        check_resumable(state["settings"], cfg, resume)
+    sft_path = state.get("reference", rl.checkpoint)
+    policy, model_cfg = load_planner(resume or sft_path, map_location=device)
+    reference = None
+    if rl.lambda_kl > 0:
+        reference = load_planner(sft_path, map_location=device)[0].requires_grad_(False)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=float(rl.lr), weight_decay=float(rl.weight_decay))
+    if resume:
+        optimizer.load_state_dict(state["optimizer"])
+    start, history = int(state.get("step", 0)), list(state.get("history", []))
+    if start > rl.steps:
+        raise ValueError(f"rl.steps={rl.steps}: the checkpoint {resume} is already at step {start}")
+    config = {**to_dict(cfg), "model": to_dict(model_cfg)["model"], "tokens": to_dict(model_cfg)["tokens"]}
+
+    pool = rewards if rewards is not None else RewardPool(cfg)
+    try:
+        tags = {"checkpoint": str(sft_path), "data": cfg.data.out, **({"resumed_from": str(resume)} if resume else {})}
+        with start_run(cfg, "rl", tags=tags), concurrent.futures.ThreadPoolExecutor(1, "rewards") as background:
+            test_before = state.get("test_before") or test_split_pdms(policy, cfg)
+            mlflow.log_metrics(_test_metrics(test_before, "before"), step=0)
+
+            def save(step: int) -> None:
+                save_checkpoint(out / CHECKPOINT, policy, optimizer, config,
+                                {"step": step, "history": history, "test_before": test_before,
+                                 "reference": str(sft_path), "settings": resume_settings(cfg)})
+
+            scenes = train_scenes(cfg.data.out, int(rl.seed), int(rl.shuffle_buffer), start * rl.scenes_per_step)
+            steps = range(start, int(rl.steps))
+            bar = tqdm(steps, desc="rl", unit="step", file=sys.stderr, disable=not progress)
+            for step in bar:
+                samples = list(itertools.islice(scenes, int(rl.scenes_per_step)))
+                metrics = rl_step(policy, reference, optimizer, samples, cfg, pool, background,
+                                  step_generator(int(rl.seed), step, device))
+                history.append(metrics)
+                mlflow.log_metrics(metrics, step=step + 1)
+                bar.set_postfix(reward=f"{metrics['reward_mean']:.3f}", kl=f"{metrics['kl']:.4f}")
+                if (step + 1) % rl.checkpoint_every == 0 or step + 1 == rl.steps:
+                    save(step + 1)
+            if start == rl.steps:  # nothing left to run: the checkpoint stays what it was
+                save(start)
+            test_after = test_split_pdms(policy, cfg)
+            mlflow.log_metrics(_test_metrics(test_after, "after"), step=int(rl.steps))
+            summary = run_summary(cfg, history, test_before, test_after)
+            atomic_write_json(out / "metrics.json", summary)
+            write_curve(out / "steps.csv", history)
+            for name in ("metrics.json", "steps.csv"):
+                mlflow.log_artifact(str(out / name))
+    finally:
+        if rewards is None:
+            pool.close()
+    return summary
+
+
+def run_summary(cfg: Config, history: list[dict], before: dict, after: dict) -> dict:
+    rl = cfg.rl
+    group = int(rl.n_goals) * int(rl.drafts_per_goal)
+    tail = history[-max(1, len(history) // 4):] if history else []
+    mean = lambda key, rows: float(np.mean([h[key] for h in rows])) if rows else math.nan  # noqa: E731
+    step_s = sum(h["time_step_s"] for h in history)
+    return {
+        "steps": len(history),
+        "rollouts": len(history) * int(rl.scenes_per_step) * group,
+        "reward_mean_first_step": history[0]["reward_mean"] if history else math.nan,
+        "reward_mean_last_quarter": mean("reward_mean", tail),
+        "kl_last_quarter": mean("kl", tail),
+        "clip_fraction_mean": mean("clip_fraction", history),
+        "rollouts_per_s": len(history) * int(rl.scenes_per_step) * group / step_s if step_s else math.nan,
+        "reward_wait_share": sum(h["time_reward_wait_s"] for h in history) / step_s if step_s else math.nan,
+        "test_samples": after["samples"],
+        "test_before": {k: v for k, v in before.items() if isinstance(v, dict)},
+        "test_after": {k: v for k, v in after.items() if isinstance(v, dict)},
+    }
+
+
+def trainer_threads(cfg: Config) -> int:
+    """rl.torch_threads, or the CPUs of this process that the local reward workers leave free (at least 1)."""
+    if cfg.rl.torch_threads:
+        return int(cfg.rl.torch_threads)
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cpus - math.ceil(cfg.rl.reward_workers * cfg.rl.reward_worker_cpus))
+
+
+def main(argv: list[str] | None = None) -> None:
+    """`key=value` overrides as in every stage (stages.common.parse_args), then `train`."""
+    from stages.common import parse_args
+
+    cfg = parse_args(argv)
+    try:
+        check_settings(cfg)
+        resolve_device(cfg.rl.device)
+    except (ValueError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    torch.set_num_threads(trainer_threads(cfg))
+    start = time.perf_counter()
+    try:
+        summary = train(cfg, progress=True)
+    except (DataError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+    before, after = summary["test_before"], summary["test_after"]
+    for method in ("draft", "autoedit"):
+        print(f"test PDMS {method:>8}: before {before[method]['pdms']:.1f}  after {after[method]['pdms']:.1f}")
+    print(f"{summary['steps']} steps, reward {summary['reward_mean_first_step']:.3f} -> "
+          f"{summary['reward_mean_last_quarter']:.3f} (last quarter) in {time.perf_counter() - start:.0f} s "
+          f"-> {cfg.rl.out}", file=sys.stderr)

@@ -1,0 +1,249 @@
+"""The composed-rollout objective (paper eq. 2, §4.4): against a loop-by-loop transcription of eq. 2, on hand cases,
+and on real recorded rollouts of a small planner through the decoder's replay."""
+
+import math
+
+import pytest
+import torch
+
+from pipeline.config import load_config
+from pipeline.decode.plan import plan
+from pipeline.model.inputs import PAD, PlannerInputs
+from pipeline.model.planner import build_planner
+from pipeline.rl.objective import clipped_objective, credited_transitions, group_advantages, k3_kl
+from pipeline.rl.rollout import Rollouts, rollout_decode_config, transition_log_probs
+
+# A model and token grid small enough for milliseconds per pass; the grid covers a 4 s plan at up to 14 m/s.
+TINY = [
+    "model.size=custom", "model.d_model=32", "model.n_layers=2", "model.n_heads=4", "model.ffn_hidden=64",
+    "model.action_ffn_hidden=16", "model.vit_d_model=16", "model.vit_layers=1", "model.vit_heads=2",
+    "model.vit_ffn_hidden=32", "model.patch_size=8", "model.camera_pool=2", "model.image_height=16",
+    "model.image_width=32", "model.instruction_tokens=6",
+    "tokens.x_min=-4.0", "tokens.x_max=60.0", "tokens.y_min=-8.0", "tokens.y_max=8.0", "tokens.resolution=1.0",
+    "decode.top_k=32", "decode.s_draft=3", "decode.k_edit=2", "decode.edit_threshold=0.9",
+    "rl.n_goals=2", "rl.drafts_per_goal=2",
+]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models run fastest on one thread (two threads on a loaded 2-core machine mostly wait on each other)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny_config(*overrides: str):
+    return load_config([*TINY, *overrides], path=None)
+
+
+def tiny_planner(cfg, seed: int = 0):
+    torch.manual_seed(seed)
+    return build_planner(cfg).eval()
+
+
+def random_inputs(planner, b: int, seed: int = 0) -> PlannerInputs:
+    g = torch.Generator().manual_seed(seed)
+    s = planner.spec
+    words = torch.randint(2, 20, (b, s.instruction_tokens), generator=g)
+    words[:, 4:] = PAD
+    return PlannerInputs(
+        cameras=torch.randint(0, 256, (b, 2, 3, s.image_height, s.image_width, 3), generator=g, dtype=torch.uint8),
+        instruction=words, ego=torch.randn(b, 4, 10, generator=g))
+
+
+def recorded_rollouts(cfg, planner, b: int = 3, seed: int = 0) -> Rollouts:
+    inputs = random_inputs(planner, b, seed)
+    plans = plan(planner, inputs, rollout_decode_config(cfg), drafts_per_goal=cfg.rl.drafts_per_goal,
+                 generator=torch.Generator().manual_seed(seed))
+    return Rollouts(tuple([None] * b), inputs, plans)
+
+
+def eq2_by_loops(log_prob, old, adv, changed, eps, ref=None, lam=0.0) -> float:
+    """Eq. 2 for one group (rows = g), written as its sums: -1/G sum_g 1/L sum_s sum_p 1[...] min(...) + KL."""
+    g_n, s_n, l_n = len(changed), len(changed[0]), len(changed[0][0])
+    policy = kl = 0.0
+    for g in range(g_n):
+        row_policy = row_kl = 0.0
+        for s in range(s_n):
+            for p in range(l_n):
+                if not changed[g][s][p]:
+                    continue
+                r = math.exp(log_prob[g][s][p] - old[g][s][p])
+                row_policy += min(r * adv[g], min(max(r, 1 - eps), 1 + eps) * adv[g])
+                if ref is not None:
+                    q = ref[g][s][p] - log_prob[g][s][p]
+                    row_kl += math.exp(q) - q - 1
+        policy += row_policy / l_n
+        kl += row_kl / l_n
+    return -policy / g_n + lam * kl / g_n
+
+
+# --- the objective on its own -------------------------------------------------------------------------------
+
+
+def test_group_advantage_is_reward_minus_group_mean():
+    rewards = torch.tensor([[1.0, 0.5, 0.0, 0.5], [0.9, 0.9, 0.9, 0.9]])
+    expected = torch.tensor([[0.5, 0.0, -0.5, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    assert torch.allclose(group_advantages(rewards), expected)
+    with pytest.raises(ValueError, match="rewards"):
+        group_advantages(torch.zeros(4))
+
+
+def test_k3_is_zero_at_equality_non_negative_and_hand_valued():
+    logp = torch.tensor([-1.0, -2.0, -0.5])
+    assert torch.equal(k3_kl(logp, logp), torch.zeros(3))
+    ref = torch.tensor([-1.5, -1.0, -0.5])
+    q = ref - logp
+    assert torch.allclose(k3_kl(logp, ref), torch.exp(q) - q - 1)
+    assert (k3_kl(torch.randn(100), torch.randn(100)) >= 0).all()
+
+
+def test_matches_eq2_written_as_loops_including_both_clip_sides():
+    g = torch.Generator().manual_seed(0)
+    shape = (6, 5, 16)
+    old = -torch.rand(shape, generator=g) * 3
+    log_prob = old + torch.randn(shape, generator=g) * 0.4  # ratios well outside 1 +- 0.2 on both sides
+    ref = old + torch.randn(shape, generator=g) * 0.3
+    changed = torch.rand(shape, generator=g) < 0.3
+    adv = torch.tensor([0.7, -0.4, 0.0, 0.2, -0.5, 0.0])
+    terms = clipped_objective(log_prob, old, adv, changed, 0.2, ref, 0.05)
+    expected = eq2_by_loops(log_prob.tolist(), old.tolist(), adv.tolist(), changed.tolist(), 0.2, ref.tolist(), 0.05)
+    assert terms.loss.item() == pytest.approx(expected, rel=1e-5)
+    assert terms.clip_fraction.item() > 0
+    assert terms.credited.item() == changed.sum().item()
+
+
+def test_hand_case_clip_picks_the_pessimistic_side():
+    # one row, one step, two positions changed out of L = 2
+    old = torch.log(torch.tensor([[[0.5, 0.5]]]))
+    new = torch.log(torch.tensor([[[0.8, 0.2]]]))  # ratios 1.6 and 0.4
+    changed = torch.ones(1, 1, 2, dtype=torch.bool)
+    up = clipped_objective(new, old, torch.tensor([1.0]), changed, 0.2)
+    # A > 0: min(1.6, 1.2) = 1.2 and min(0.4, 0.8) = 0.4 -> -(1.2 + 0.4) / 2
+    assert up.policy.item() == pytest.approx(-0.8)
+    assert up.clip_fraction.item() == pytest.approx(0.5)
+    down = clipped_objective(new, old, torch.tensor([-1.0]), changed, 0.2)
+    # A < 0: min(-1.6, -1.2) = -1.6 and min(-0.4, -0.8) = -0.8 -> (1.6 + 0.8) / 2
+    assert down.policy.item() == pytest.approx(1.2)
+    assert (down.ratio_min.item(), down.ratio_max.item()) == pytest.approx((0.4, 1.6))
+
+
+def test_all_advantages_zero_gives_zero_policy_loss_and_no_policy_gradient():
+    g = torch.Generator().manual_seed(1)
+    log_prob = (-torch.rand(4, 3, 16, generator=g)).requires_grad_()
+    old = log_prob.detach() + 0.3 * torch.randn(4, 3, 16, generator=g)
+    terms = clipped_objective(log_prob, old, torch.zeros(4), torch.ones(4, 3, 16, dtype=torch.bool), 0.2)
+    assert terms.policy.item() == 0.0 and terms.loss.item() == 0.0
+    terms.loss.backward()
+    assert torch.count_nonzero(log_prob.grad) == 0
+
+
+def test_gradient_reaches_only_credited_tokens():
+    g = torch.Generator().manual_seed(2)
+    log_prob = (-torch.rand(4, 3, 16, generator=g)).requires_grad_()
+    ref = log_prob.detach() - 0.2
+    changed = torch.rand(4, 3, 16, generator=g) < 0.4
+    terms = clipped_objective(log_prob, log_prob.detach(), torch.tensor([0.3, -0.2, 0.1, -0.2]), changed, 0.2,
+                              ref, 0.1)
+    terms.loss.backward()
+    assert (log_prob.grad[~changed] == 0).all()
+    assert (log_prob.grad[changed] != 0).all()
+
+
+def test_bad_arguments_are_named():
+    x = torch.zeros(2, 3, 16)
+    mask = torch.ones(2, 3, 16, dtype=torch.bool)
+    with pytest.raises(ValueError, match="rl.clip_eps"):
+        clipped_objective(x, x, torch.zeros(2), mask, 0.0)
+    with pytest.raises(ValueError, match="reference"):
+        clipped_objective(x, x, torch.zeros(2), mask, 0.2, None, 0.1)
+    with pytest.raises(ValueError, match="advantages"):
+        clipped_objective(x, x, torch.zeros(3), mask, 0.2)
+    with pytest.raises(ValueError, match="credit"):
+        clipped_objective(x, x, torch.zeros(2), mask[:, :2], 0.2)
+    with pytest.raises(ValueError, match="phases"):
+        credited_transitions(mask, ("draft", "draft", "polish"), True)
+
+
+# --- on recorded rollouts of a real planner -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = tiny_config()
+    planner = tiny_planner(cfg)
+    return cfg, planner, recorded_rollouts(cfg, planner)
+
+
+def test_indicator_covers_unmasking_and_rewriting_and_drafting_only_credit_drops_edits(setup):
+    cfg, planner, rollouts = setup
+    record, mask_id = rollouts.record, planner.tokenizer.mask_id
+    before, after = record.states[:, :-1], record.states[:, 1:]
+    draft, edit = record.in_phase("draft"), record.in_phase("edit")
+    full = credited_transitions(record.changed, record.phases, True)
+    assert torch.equal(full, before != after)
+    # drafting: every credited token was [MASK] and became concrete; each masked position is credited once
+    assert (before[:, draft][full[:, draft]] == mask_id).all() and (after[:, draft][full[:, draft]] != mask_id).all()
+    assert (full[:, draft].sum(dim=1) == (record.states[:, 0] == mask_id)).all()
+    # AutoEdit: credited tokens were concrete and were rewritten to other concrete tokens
+    assert full[:, edit].any()
+    assert (before[:, edit][full[:, edit]] != mask_id).all() and (after[:, edit][full[:, edit]] != mask_id).all()
+    only_draft = credited_transitions(record.changed, record.phases, False)
+    assert torch.equal(only_draft[:, draft], full[:, draft]) and not only_draft[:, edit].any()
+
+
+def test_first_inner_step_has_ratio_one_and_the_clip_changes_nothing(setup):
+    cfg, planner, rollouts = setup
+    record = rollouts.record
+    credit = credited_transitions(record.changed, record.phases, True)
+    adv = group_advantages(torch.randn(rollouts.n_scenes, rollouts.group_size,
+                                       generator=torch.Generator().manual_seed(3))).flatten()
+    grads = {}
+    for name, eps in (("clipped", 0.2), ("plain", 1e9)):
+        planner.zero_grad(set_to_none=True)
+        log_prob = transition_log_probs(planner, rollouts)
+        terms = clipped_objective(log_prob, log_prob.detach(), adv, credit, eps)
+        terms.loss.backward()
+        grads[name] = (terms.loss.detach(), [p.grad.clone() for p in planner.parameters()])
+        assert terms.ratio_min.item() == 1.0 and terms.ratio_max.item() == 1.0
+        assert terms.clip_fraction.item() == 0.0
+    assert torch.equal(grads["clipped"][0], grads["plain"][0])
+    for a, b in zip(grads["clipped"][1], grads["plain"][1]):
+        assert torch.equal(a, b)
+    # At ratio 1 the gradient is the policy gradient -1/R sum_r A_r 1/L sum d grad log pi
+    planner.zero_grad(set_to_none=True)
+    log_prob = transition_log_probs(planner, rollouts)
+    reinforce = -(adv[:, None, None] * torch.where(credit, log_prob, 0.0)).sum((1, 2)).div(16).mean()
+    reinforce.backward()
+    for a, p in zip(grads["plain"][1], planner.parameters()):
+        assert torch.allclose(a, p.grad, atol=1e-7, rtol=1e-5)
+    # and the replay reproduces the log-probabilities the decoder recorded while sampling
+    assert torch.allclose(log_prob.detach(), record.log_probs, atol=1e-5)
+
+
+def test_model_gradient_reaches_only_the_logits_of_changed_tokens(setup):
+    cfg, planner, rollouts = setup
+    record = rollouts.record
+    captured = []
+
+    def keep(module, args, output):
+        output.retain_grad()
+        captured.append(output)
+
+    hook = planner.action_head.register_forward_hook(keep)
+    try:
+        for credit_edit in (True, False):
+            captured.clear()
+            planner.zero_grad(set_to_none=True)
+            log_prob = transition_log_probs(planner, rollouts)
+            credit = credited_transitions(record.changed, record.phases, credit_edit)
+            adv = torch.linspace(-1, 1, log_prob.shape[0])
+            clipped_objective(log_prob, log_prob.detach(), adv, credit, 0.2, log_prob.detach() - 0.1,
+                              0.05).loss.backward()
+            grad = captured[-1].grad.view(*record.changed.shape, -1)  # (R, S, L, V): replay rows are row-major
+            reached = grad.abs().sum(-1) > 0
+            assert torch.equal(reached, credit)
+    finally:
+        hook.remove()
