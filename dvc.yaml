@@ -80,6 +80,7 @@ stages:
       - pipeline/pdms
       - pipeline/rl
       - pipeline/tokens.py
+      - pipeline/training/checkpoint.py
       - stages/rl.py
     params:
       - rl

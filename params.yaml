@@ -145,11 +145,13 @@ rl:
   clip_eps: 0.2
   lambda_kl: 0.01
   credit_edit: true
+  credit_goal: true
+  baseline: goal
   temperature: 1.0
   inner_steps: 2
   steps: 30
   scenes_per_step: 8
-  lr: 1.0e-05
+  lr: 3.0e-05
   weight_decay: 0.0
   grad_clip: 1.0
   seed: 0

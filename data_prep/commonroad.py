@@ -14,10 +14,11 @@ every location.
 Tracks: NGSIM positions are noisy. Each recorded segment's positions are smoothed with a Savitzky-Golay
 filter (`smoothing_window` steps of 0.1 s, `smoothing_order`); velocity and acceleration are the same
 filter's derivatives over the wider `derivative_window` (at 9 steps p99 |a| is ~6 m/s^2 and 7 % of the 5.5 s
-ego windows exceed 8 m/s^2 somewhere; at 21 steps 3.2 m/s^2 and 0.3 %). Heading is the recorded orientation
-(unwrapped) smoothed over `derivative_window`: above 3 m/s it agrees with the smoothed velocity's direction
-(p99 0.065 rad), and unlike that direction it stays defined when a vehicle stands or creeps in a queue,
-where the direction of noisy positions swings by up to pi. Static obstacles are boxes present over the
+ego windows exceed 8 m/s^2 somewhere; at 21 steps 3.2 m/s^2 and 0.3 %). Heading: rear_axle_heading, the
+heading of a car whose rear axle does not slip along the smoothed path, from the recorded orientation
+(smoothed over `derivative_window`) at the segment's first step. The recorded orientation itself swings by up
+to 0.23 rad while a car stands in a queue (boxes 7 cm apart then touch) and lags by up to 0.9 rad through slow
+turns, which bends the rear-axle path the builder derives from it. Static obstacles are boxes present over the
 whole window.
 
 Ego candidates: every vehicle (car, truck, ...) recorded without a gap for at least `min_track_s`; one sample
@@ -39,7 +40,8 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import savgol_filter
 
-from data_prep.builder import FUTURE_FRAMES, HISTORY_FRAMES, GlobalScene, Track, box_corners, build_sample
+from data_prep.builder import FUTURE_FRAMES, HISTORY_FRAMES, GlobalScene, Track, box_corners, build_sample, \
+    ego_params_from_box
 from data_prep.commonroad_windows import WindowFile, traffic_windows
 from data_prep.commonroad_xml import OBSTACLE_TYPE_MAP, VEHICLE_TYPES, XmlObstacle, XmlScenario, XmlTraffic, \
     read_scenario, read_traffic
@@ -53,6 +55,7 @@ SOURCE = "commonroad"
 BOX_HEIGHT_M = {"car": 1.777, "taxi": 1.777, "priorityVehicle": 1.777, "parkedVehicle": 1.777,
                 "truck": 3.5, "bus": 3.2, "motorcycle": 1.5, "bicycle": 1.7, "pedestrian": 1.75}
 DEFAULT_BOX_HEIGHT_M = 1.0
+HEADING_SPEED_FLOOR_MPS = 0.1  # smoothed NGSIM positions of a standing car still drift at up to ~0.05 m/s
 
 
 @dataclass(frozen=True)
@@ -151,7 +154,7 @@ def unit_samples(unit: CommonRoadUnit, cfg: Config, report: SkipReport) -> Itera
 
 def _sample_windows(recordings: list[_Recording], cr: CommonRoadConfig, report: SkipReport
                     ) -> list[tuple[int, int, int]]:
-    """(recording, ego track, t0 on its timeline) of every sample to build, in recording and time order.
+    """(recording, ego track, t0 on its timeline) of every sample to build, ordered by recording, vehicle, t0.
     Vehicles too short in every recording are counted once each; a vehicle-moment offered by several
     recordings is built from one of them and the others are counted as duplicates."""
     best: dict[tuple[str, int], tuple[tuple[int, int], int, int, int]] = {}
@@ -216,9 +219,13 @@ def _track(o: XmlObstacle, total: int, cr: CommonRoadConfig) -> Track:
         keep = o.steps < total
         steps, xy, ori = o.steps[keep], o.xy[keep], o.orientation[keep]
         breaks = np.flatnonzero(np.diff(steps) != 1) + 1
+        axle = ego_params_from_box(o.length, o.width).rear_axle_to_center
         for seg in np.split(np.arange(len(steps)), breaks):
-            states[steps[seg]] = smooth_segment(xy[seg], ori[seg], AGENT_DT, cr.smoothing_window,
-                                                     cr.derivative_window, cr.smoothing_order)
+            smoothed = smooth_segment(xy[seg], ori[seg], AGENT_DT, cr.smoothing_window, cr.derivative_window,
+                                      cr.smoothing_order)
+            smoothed[:, 2] = rear_axle_heading(smoothed[0, 2], xy[seg], AGENT_DT, axle, cr.smoothing_window,
+                                               cr.smoothing_order)
+            states[steps[seg]] = smoothed
             valid[steps[seg]] = True
     return Track(
         token=f"static:{o.id}" if o.static else o.id,
@@ -244,6 +251,29 @@ def smooth_segment(xy: np.ndarray, orientation: np.ndarray, dt: float, window: i
     out[:, 5:7] = _savgol(xy, derivative_window, order, 2, dt)
     out[:, 2] = wrap_angle(_savgol(np.unwrap(orientation), derivative_window, order, 0, dt))
     return out
+
+
+def rear_axle_heading(initial: float, xy: np.ndarray, dt: float, rear_axle_to_center: float, window: int,
+                      order: int) -> np.ndarray:
+    """Headings (N,) of a rigid car whose rear axle, rear_axle_to_center behind its box centre, does not slip,
+    driven along the centre positions xy (N, 2), starting from `initial`: over each step of arc length ds the
+    heading turns towards the centre's course c as a trailer towards its hitch, tan((h - c) / 2) shrinking by
+    exp(-ds / rear_axle_to_center). Course and ds come from the Savitzky-Golay derivative over `window`; below
+    HEADING_SPEED_FLOOR_MPS, the jitter of positions of a standing car, nothing turns. So the heading holds while
+    a car stands or creeps (where recorded NGSIM orientations swing by up to 0.23 rad, and CommonRoad's hold a
+    stale value through a slow turn), lags the course by the slip d * curvature in a turn, and the rear axle
+    that the builder derives from it moves along it, as the replaying bicycle model's does."""
+    velocity = _savgol(xy, window, order, 1, dt)
+    speed = np.maximum(np.hypot(velocity[:, 0], velocity[:, 1]) - HEADING_SPEED_FLOOR_MPS, 0.0)
+    course = np.arctan2(velocity[:, 1], velocity[:, 0])
+    decay = np.exp(-0.5 * (speed[1:] + speed[:-1]) * dt / rear_axle_to_center)
+    mid_course = course[:-1] + 0.5 * wrap_angle(course[1:] - course[:-1])
+    heading = np.empty(len(xy))
+    heading[0] = initial
+    for k in range(len(xy) - 1):
+        off = np.tan(0.5 * wrap_angle(heading[k] - mid_course[k])) * decay[k]
+        heading[k + 1] = mid_course[k] + 2.0 * np.arctan(off)
+    return wrap_angle(heading)
 
 
 def _savgol(xy: np.ndarray, window: int, order: int, deriv: int, dt: float) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 One work unit is one episode (environment id, episode index). The environment is reset with a seed derived from
 `data.highway_env.seed` and the episode index, its controlled vehicle is replaced by highway-env's own IDMVehicle
-(IDM car following + MOBIL lane changes, route and destination kept): the expert. The road is stepped here at
+(IDM car following + MOBIL lane changes, route and destination kept) with a curve-speed limit added
+(CurveSpeedIDMVehicle; highway-env's IDM takes a 9 m bend at 9 m/s): the expert. The road is stepped here at
 10 Hz (`road.act(); road.step(0.1)`, plus the intersection's own traffic spawning once a second, as its `step`
 would), and every vehicle is recorded at every step. Coordinates are mirrored into the project's right-handed
 frame (see data_prep.highway_map).
@@ -12,6 +13,14 @@ horizon inside the episode. By design (report.skip): windows where the ego has c
 footprint leaves the drivable area (the end of a finite road). Other vehicles count as observed only while their
 centre is on the drivable area; a crashed one stays where it stopped, an obstacle as it is in the simulator.
 The last `test_episodes_per_env` episodes of each environment form the test split.
+
+Ego geometry (EGO_PARAMS): highway-env moves a vehicle's box centre with the slip of a bicycle whose axles sit
+LENGTH / 2 before and behind it, so the one point of the box that never slips is the rear one: rear axle =
+centre - LENGTH / 2, wheel base = LENGTH, and the rear-axle path follows the heading, as the replaying nuPlan
+bicycle requires. Measured on the test episodes, this pair keeps the replayed footprint closest to the recorded
+one (mean corner error 1.6 m on roundabout-v0, 1.2 m on intersection-v0, against 2.0 / 1.6 m with the Pacifica's
+1.41 m axle offset scaled to the box); the wheel base hardly matters (5.0 or 3.0 m: within 0.1 m). The error is
+NAVSIM's tracker's: it starts from zero steering and drifts ~1.1 m outwards on a 24 m arc at 8 m/s.
 """
 
 from __future__ import annotations
@@ -206,7 +215,8 @@ class CurveSpeedIDMVehicle(IDMVehicle):
             stations = np.arange(s, float(lane.length), CURVE_STEP_M)
             if len(stations):
                 curvature = np.array([lane_curvature(lane, st) for st in stations])
-                bend = np.sqrt(CURVE_LAT_ACCEL_MPS2 / np.maximum(curvature, 1e-6))
+                with np.errstate(divide="ignore"):
+                    bend = np.sqrt(CURVE_LAT_ACCEL_MPS2 / curvature)  # inf on a straight
                 limit = min(limit, float(np.min(np.sqrt(bend**2 + 2 * CURVE_BRAKE_MPS2 * (travelled + stations - s)))))
             travelled += float(lane.length) - s
             nxt = network.next_lane(index, route=route, position=lane.position(lane.length, 0.0))

@@ -8,7 +8,13 @@
 - ROADBLOCK polygons: groups of laterally adjacent same-direction lanelets outside intersections, so a lane
   change between adjacent lanes stays inside one drivable polygon.
 - INTERSECTION polygons: one per 2020a intersection element, else per touching group of intersection
-  lanelets.
+  lanelets; the union is closed by JUNCTION_CLOSING_M, so that the notches between a junction's turning
+  lanelets narrower than 4 m (paved in the real junction, where NGSIM drivers cut through) are drivable, as
+  nuPlan's intersection polygon covers the whole junction.
+- Strips between drivable areas that no lanelet covers and that are narrower than GAP_M (a ramp's gore, bounds
+  of neighbouring lanelets drawn apart: up to 0.4 m on US-101) join the areas beside them (gap_fill).
+- MapExtent: the lanelets' surface and dead ends, to tell a recording that runs on past the end of the mapped
+  road (the source drops those samples) from a box overhanging the road's side (kept: that is the recording).
 
 Intersection lanelets: a 2020a file's `intersection` elements (the incomings' right/straight/left
 successors). Where a file has none (every 2018b file), a geometric rule: a lanelet is in an intersection if
@@ -18,8 +24,9 @@ diverges from or merges with such a crossing lanelet (the right turns of the sam
 splits alone (ramps, driveways) do not make an intersection. On the NGSIM maps this marks the Lankershim and
 Peachtree junctions and nothing on US-101.
 
-Polygon unions are closed by CLOSING_M (buffer out, then in) so that the float-level slivers between
+Roadblock unions are closed by CLOSING_M (buffer out, then in) so that the float-level slivers between
 neighbouring lanelets' bounds do not split a roadblock; holes are dropped (MapPolygon has an exterior only).
+A closed union always keeps every lanelet it was made of.
 """
 
 from __future__ import annotations
@@ -91,7 +98,7 @@ class MapExtent:
     """The lanelet network's surface and its dead ends: where a recorded box can leave the mapped road."""
 
     surface: shapely.Geometry  # union of the lanelet polygons
-    ends: shapely.Geometry  # the end edge of every lanelet without successor, the start edge of every one without predecessor
+    ends: shapely.Geometry  # end edges of lanelets without successor, start edges of those without predecessor
 
     def runs_off(self, corners: np.ndarray) -> bool:
         """Whether any of the (..., 2) points lies off the surface with a dead end as its nearest edge: the

@@ -196,11 +196,12 @@ class RLConfig:
     lambda_kl: float = 0.01  # weight of the k3 KL estimate against the frozen reference (the SFT checkpoint)
     credit_edit: bool = True  # False: drafting-only credit (the ablation)
     credit_goal: bool = True  # the decision (goal tokens unmasked from the all-[MASK] block) as transition 0
+    baseline: str = "goal"  # goal: goal step vs the scene, later steps vs their goal's drafts; group: eq. 16 for all
     temperature: float = 1.0  # of the rollout policy (goals, drafting, AutoEdit); ratios and the KL are under it
     inner_steps: int = 2  # optimisation epochs over each batch of rollouts (the first one at ratio 1)
     steps: int = 30  # RL steps: rollouts of scenes_per_step train scenes, then inner_steps updates
     scenes_per_step: int = 8
-    lr: float = 1.0e-5  # AdamW, constant
+    lr: float = 3.0e-5  # AdamW, constant
     weight_decay: float = 0.0
     grad_clip: float = 1.0  # gradient-norm clip; 0 = off
     seed: int = 0  # scene order and rollout sampling are functions of (seed, step): resumes are exact

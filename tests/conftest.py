@@ -44,3 +44,28 @@ def short_tmp_dir():
     path = Path(tempfile.mkdtemp(prefix="rd2-", dir="/tmp"))
     yield path
     shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray instance for the whole test session (Ray allows one per process), with its files under a
+    short temp dir: no /tmp/ray, no ~/.ray."""
+    import shutil
+    import tempfile
+
+    import ray
+
+    from pipeline.config import load_config
+    from pipeline.rl.ray_runtime import connect, isolated_ray_env
+
+    root = Path(tempfile.mkdtemp(prefix="rd2-ray-", dir="/tmp"))
+    with pytest.MonkeyPatch.context() as mp:
+        for key, value in isolated_ray_env(root).items():
+            mp.setenv(key, value)
+        mp.delenv("RAY_ADDRESS", raising=False)
+        assert connect(load_config().rl)
+        try:
+            yield
+        finally:
+            ray.shutdown()
+            shutil.rmtree(root, ignore_errors=True)

@@ -143,7 +143,9 @@ def test_geometric_intersection_rule_for_2018b(tmp_path):
     assert {i for i, k in kind.items() if k == "LANE_CONNECTOR"} == {"a", "b", "r"}
     assert {i for i, k in kind.items() if k == "LANE"} == {"a0", "b0", "m1", "m2", "m3"}
     (ix,) = [p for p in m.polygons if p.type == "INTERSECTION"]
-    assert shapely.Polygon(ix.exterior).area == pytest.approx(30 + 30 + 9 - 9, rel=1e-6)  # a + b + r - overlap
+    # a + b + r - overlap (a and b share 3 x 3 m), plus the 3 m x 1 m notch below a between r and b, which the
+    # junction closing fills (notches narrower than 4 m are paved in a real junction)
+    assert shapely.Polygon(ix.exterior).area == pytest.approx(30 + 30 + 9 - 9 + 3, rel=1e-6)
 
 
 def test_parse_2020a_signs_and_intersections(tmp_path):
@@ -202,10 +204,13 @@ def test_traffic_signature_ignores_the_planning_problem_and_number_formatting(tm
 
 def make_folder(root: Path) -> Path:
     root.mkdir()
-    for name, x0 in [("USA_AAA-1_1_T-1", 5.0), ("USA_AAA-1_2_T-1", 5.0), ("USA_AAA-2_1_T-1", 6.0),
-                     ("USA_AAA-3_1_T-1", 7.0), ("USA_AAA-4_1_T-1", 8.0), ("USA_BBB-1_1_T-1", 9.0)]:
-        pp = planning_problem(x=0 if name.endswith("1_T-1") else 30)  # AAA-1_1 and AAA-1_2: same traffic
-        write(root / f"{name}.xml", scenario(straight_road(obstacle("10", ego_xy(70, x0=x0)), pp), benchmark=name))
+    # AAA-1_1 and AAA-1_2: same traffic (vehicle 10); the others carry other vehicles (ids 11...), so no
+    # vehicle's path recurs in two windows and they stay distinct windows
+    for name, vid, x0 in [("USA_AAA-1_1_T-1", "10", 5.0), ("USA_AAA-1_2_T-1", "10", 5.0),
+                          ("USA_AAA-2_1_T-1", "11", 6.0), ("USA_AAA-3_1_T-1", "12", 7.0),
+                          ("USA_AAA-4_1_T-1", "13", 8.0), ("USA_BBB-1_1_T-1", "14", 9.0)]:
+        pp = planning_problem(x=0 if name.endswith("1_T-1") else 30)
+        write(root / f"{name}.xml", scenario(straight_road(obstacle(vid, ego_xy(70, x0=x0)), pp), benchmark=name))
     return root
 
 
@@ -239,7 +244,7 @@ def test_unit_samples_on_a_small_file(tmp_path):
     assert [s.meta["t0"] for s in samples] == [1.5, 2.0, 2.5]
     s = samples[0]
     assert {k: s.meta[k] for k in ("source", "log", "ego_id", "split", "location")} == {
-        "source": "commonroad", "log": "USA_BBB-1_1_T-1", "ego_id": "10", "split": "test", "location": "USA_BBB"}
+        "source": "commonroad", "log": "USA_BBB-1_1_T-1", "ego_id": "14", "split": "test", "location": "USA_BBB"}
     assert s.meta["ego"]["length"] == 4.5 and s.meta["ego"]["rear_axle_to_center"] == pytest.approx(1.461 * 4.5 / 5.176)
     np.testing.assert_allclose(s.expert[:, 0], 5.0 * np.arange(1, 9), atol=0.05)  # 10 m/s straight on
     np.testing.assert_allclose(s.expert[:, 1:], 0.0, atol=0.02)

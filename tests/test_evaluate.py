@@ -181,3 +181,18 @@ def test_stage_evaluates_a_checkpoint_on_test_shards_and_logs_to_mlflow(tmp_path
     assert runs["metrics.human.pdms"][0] == pytest.approx(metrics["human"]["pdms"])
     artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(runs["run_id"][0])}
     assert {"metrics.json", "table.md", "figures", "sweeps"} <= artifacts
+
+
+@pytest.mark.slow
+def test_scoring_over_worker_processes_equals_in_process():
+    from pipeline.config import PDMSConfig
+    from pipeline.decode.evaluation import CandidateScoring
+
+    samples = scenes(3)
+    candidates = np.stack([np.stack([constant_velocity_trajectory(s) * f for f in (0.5, 1.0)]) for s in samples])
+    with CandidateScoring(PDMSConfig(processes=1)) as local, CandidateScoring(PDMSConfig(processes=2)) as pool:
+        for baselines in (False, True):
+            a = local.score(samples, candidates, baselines=baselines)
+            b = pool.score(samples, candidates, baselines=baselines)
+            assert all(np.allclose(a[m], b[m]) for m in METRICS)
+            assert a["pdms"].shape == (3, 2 + 3 * baselines)

@@ -10,8 +10,11 @@ from pipeline.config import load_config
 from pipeline.decode.plan import plan
 from pipeline.model.inputs import PAD, PlannerInputs
 from pipeline.model.planner import build_planner
-from pipeline.rl.objective import clipped_objective, credited_transitions, group_advantages, k3_kl
+from pipeline.rl.objective import (
+    clipped_objective, credited_transitions, goal_conditioned_advantages, group_advantages, k3_kl,
+)
 from pipeline.rl.rollout import Rollouts, rollout_decode_config, transition_log_probs
+from pipeline.tokens import GOAL_POSITIONS
 
 # A model and token grid small enough for milliseconds per pass; the grid covers a 4 s plan at up to 14 m/s.
 TINY = [
@@ -91,6 +94,33 @@ def test_group_advantage_is_reward_minus_group_mean():
         group_advantages(torch.zeros(4))
 
 
+def test_goal_conditioned_advantages_hand_case():
+    rewards = torch.tensor([[[1.0, 0.8], [0.2, 0.0], [0.5, 0.5]]])  # one scene, 3 goals x 2 drafts; mean 0.5
+    goal, later = goal_conditioned_advantages(rewards)
+    assert torch.allclose(goal, torch.tensor([[[0.4, 0.4], [-0.4, -0.4], [0.0, 0.0]]]))
+    assert torch.allclose(later, torch.tensor([[[0.1, -0.1], [0.1, -0.1], [0.0, 0.0]]]))
+    # the two add up to the scene-level advantage of eq. 16
+    assert torch.allclose(goal + later, group_advantages(rewards.flatten(1)).view_as(rewards))
+
+
+def test_per_transition_advantages():
+    g = torch.Generator().manual_seed(4)
+    old = -torch.rand(3, 4, 16, generator=g)
+    new = old + 0.3 * torch.randn(3, 4, 16, generator=g)
+    changed = torch.rand(3, 4, 16, generator=g) < 0.5
+    adv = torch.tensor([0.3, -0.2, 0.1])
+    per_row = clipped_objective(new, old, adv, changed, 0.2)
+    per_step = clipped_objective(new, old, adv[:, None].expand(3, 4), changed, 0.2)
+    assert per_row.loss.item() == pytest.approx(per_step.loss.item(), rel=1e-6)
+    # step 0 with its own advantage: the loop reference, step by step
+    adv2 = adv[:, None].repeat(1, 4)
+    adv2[:, 0] = torch.tensor([-0.5, 0.4, 0.0])
+    mixed = clipped_objective(new, old, adv2, changed, 0.2)
+    expected = sum(eq2_by_loops(new[:, k:k + 1].tolist(), old[:, k:k + 1].tolist(), adv2[:, k].tolist(),
+                                changed[:, k:k + 1].tolist(), 0.2) for k in range(4))
+    assert mixed.loss.item() == pytest.approx(expected, rel=1e-5)
+
+
 def test_k3_is_zero_at_equality_non_negative_and_hand_valued():
     logp = torch.tensor([-1.0, -2.0, -0.5])
     assert torch.equal(k3_kl(logp, logp), torch.zeros(3))
@@ -165,6 +195,9 @@ def test_bad_arguments_are_named():
         clipped_objective(x, x, torch.zeros(2), mask[:, :2], 0.2)
     with pytest.raises(ValueError, match="phases"):
         credited_transitions(mask, ("draft", "draft", "polish"), True)
+    # drafting-only credit keeps the goal step
+    assert torch.equal(credited_transitions(mask, ("goal", "draft", "edit"), False)[:, :2], mask[:, :2])
+    assert not credited_transitions(mask, ("goal", "draft", "edit"), False)[:, 2].any()
 
 
 # --- on recorded rollouts of a real planner -------------------------------------------------------------------
@@ -223,6 +256,23 @@ def test_first_inner_step_has_ratio_one_and_the_clip_changes_nothing(setup):
     assert torch.allclose(log_prob.detach(), record.log_probs, atol=1e-5)
 
 
+def test_the_goal_step_unmasks_the_goal_and_replays_the_decoders_goal_posterior(setup):
+    cfg, planner, rollouts = setup
+    changed, phases = rollouts.transitions(credit_goal=True)
+    record = rollouts.record
+    assert phases == ("goal", *record.phases) and torch.equal(changed[:, 1:], record.changed)
+    goal_positions = torch.zeros(16, dtype=torch.bool)
+    goal_positions[list(GOAL_POSITIONS)] = True
+    assert (changed[:, 0] == goal_positions).all()
+    with torch.no_grad():
+        log_prob = transition_log_probs(planner, rollouts, credit_goal=True)
+    assert torch.equal(log_prob[:, 1:], transition_log_probs(planner, rollouts).detach())
+    # at T = 1 the goal step's log-probability is the joint goal posterior the decoder ranked the goal by
+    per_row = rollouts.plans.goals.log_prob.repeat_interleave(cfg.rl.drafts_per_goal, dim=1).flatten()
+    assert torch.allclose(log_prob[:, 0].sum(-1), per_row, atol=1e-6)
+    assert (log_prob[:, 0, ~goal_positions] == 0).all()
+
+
 def test_model_gradient_reaches_only_the_logits_of_changed_tokens(setup):
     cfg, planner, rollouts = setup
     record = rollouts.record
@@ -234,16 +284,18 @@ def test_model_gradient_reaches_only_the_logits_of_changed_tokens(setup):
 
     hook = planner.action_head.register_forward_hook(keep)
     try:
-        for credit_edit in (True, False):
+        for credit_edit, credit_goal in ((True, False), (False, False), (True, True)):
             captured.clear()
             planner.zero_grad(set_to_none=True)
-            log_prob = transition_log_probs(planner, rollouts)
-            credit = credited_transitions(record.changed, record.phases, credit_edit)
+            log_prob = transition_log_probs(planner, rollouts, credit_goal)
+            credit = credited_transitions(*rollouts.transitions(credit_goal), credit_edit)
             adv = torch.linspace(-1, 1, log_prob.shape[0])
             clipped_objective(log_prob, log_prob.detach(), adv, credit, 0.2, log_prob.detach() - 0.1,
                               0.05).loss.backward()
-            grad = captured[-1].grad.view(*record.changed.shape, -1)  # (R, S, L, V): replay rows are row-major
-            reached = grad.abs().sum(-1) > 0
-            assert torch.equal(reached, credit)
+            grad = captured[0].grad.view(*record.changed.shape, -1)  # (R, S, L, V): replay rows are row-major
+            assert torch.equal(grad.abs().sum(-1) > 0, credit[:, -record.n_steps:])
+            if credit_goal:  # the fully masked pass, one row per scene: only its goal positions
+                reached = captured[1].grad.abs().sum(-1) > 0
+                assert reached[:, list(GOAL_POSITIONS)].all() and reached.sum() == 2 * rollouts.n_scenes
     finally:
         hook.remove()

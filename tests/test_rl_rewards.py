@@ -133,20 +133,6 @@ def _claim(marker: str) -> bool:
         return False
 
 
-@pytest.fixture(scope="module")
-def local_ray(short_tmp_dir):
-    """One local Ray instance for the module, with its files under a temp dir (no /tmp/ray, no ~/.ray)."""
-    with pytest.MonkeyPatch.context() as mp:
-        for key, value in isolated_ray_env(short_tmp_dir / "local").items():
-            mp.setenv(key, value)
-        mp.delenv("RAY_ADDRESS", raising=False)
-        assert connect(load_config().rl)
-        try:
-            yield
-        finally:
-            ray.shutdown()
-
-
 def rl_cfg(**rl):
     return load_config([f"rl.{k}={v}" for k, v in rl.items()])
 

@@ -89,6 +89,23 @@ def test_rollouts_are_groups_of_composed_draft_and_edit_transitions(world):
         assert torch.allclose(transition_log_probs(planner, rollouts), record.log_probs, atol=1e-5)
 
 
+def test_goal_baseline_scores_the_goal_against_the_scene_and_later_steps_against_their_goal(world):
+    cfg = run_cfg(world, "unused")
+    planner, _ = load_planner(cfg.rl.checkpoint)
+    samples = list(itertools.islice(rl_train.train_scenes(cfg.data.out, 0, 4), 2))
+    rollouts = sample_rollouts(planner, samples, cfg, torch.Generator().manual_seed(0))
+    reward = torch.tensor([[0.0, 1.0, 2.0, 3.0], [1.0, 1.0, 1.0, 1.0]])  # 2 goals x 2 drafts per scene
+    _, phases = rollouts.transitions(credit_goal=True)
+    adv = rl_train.transition_advantages(reward, rollouts, phases, "goal")
+    assert adv.shape == (8, len(phases))
+    # scene 0: goal means 0.5 and 2.5 against the scene's 1.5; each draft against its goal's mean
+    assert adv[:4, 0].tolist() == [-1.0, -1.0, 1.0, 1.0]
+    assert (adv[:4, 1:] == torch.tensor([-0.5, 0.5, -0.5, 0.5])[:, None]).all()
+    assert (adv[4:] == 0).all()
+    assert torch.equal(rl_train.transition_advantages(reward, rollouts, phases, "group"),
+                       (reward - reward.mean(1, keepdim=True)).flatten())
+
+
 def test_short_run_resumes_to_the_uninterrupted_run_and_loads_as_a_planner(world):
     whole = rl_train.train(run_cfg(world, "whole", "rl.steps=3"), rewards=ToyRewards())
     rl_train.train(run_cfg(world, "parts", "rl.steps=2"), rewards=ToyRewards())
@@ -147,19 +164,6 @@ def test_resume_refuses_other_settings(world):
                        rewards=ToyRewards())
     with pytest.raises(FileNotFoundError, match="rl.resume"):
         rl_train.train(run_cfg(world, "nothing_here", "rl.resume=last"), rewards=ToyRewards())
-
-
-@pytest.fixture(scope="module")
-def local_ray(short_tmp_dir):
-    with pytest.MonkeyPatch.context() as mp:
-        for key, value in isolated_ray_env(short_tmp_dir / "local").items():
-            mp.setenv(key, value)
-        mp.delenv("RAY_ADDRESS", raising=False)
-        assert connect(tiny_config().rl)
-        try:
-            yield
-        finally:
-            ray.shutdown()
 
 
 def test_a_step_with_the_ray_reward_workers_rewards_the_pdms_of_the_final_trajectories(world, local_ray):

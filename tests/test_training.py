@@ -292,7 +292,8 @@ def test_stage_logs_to_mlflow_and_a_resume_continues_the_run(data_dir, tmp_path,
             f"tracking.tracking_uri={uri}", "tracking.experiment=t"]
     main(args)
     assert "3 steps; test split: total" in capsys.readouterr().out
-    main([*args, "train.max_steps=5", "train.resume=last"])
+    with pytest.warns(UserWarning, match="train.max_steps: 3 -> 5"):  # continuing past the planned end
+        main([*args, "train.max_steps=5", "train.resume=last"])
 
     client = MlflowClient(uri)
     (run,) = client.search_runs([client.get_experiment_by_name("t").experiment_id])

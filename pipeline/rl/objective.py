@@ -10,7 +10,8 @@ For G rollouts of one scene, each a sequence of token states x^0 ... x^S (drafti
   masked block). With drafting-only credit (rl.credit_edit=false) the AutoEdit steps' indicators are 0: the
   ablation that isolates the composed rollout.
 - r^s_gp = pi_theta(x^(s+1)_gp | x^s) / pi_old(x^(s+1)_gp | x^s), the committed token given the previous state.
-- A_g = R_g - mean_j R_j, the group-relative advantage (eq. 16), without division by the group's spread.
+- A_g = R_g - mean_j R_j, the group-relative advantage (eq. 16), without division by the group's spread; or
+  (rl.baseline=goal) per transition, `goal_conditioned_advantages`.
 - The sum over s and p is divided by L = 16 positions, not by the number of transitions, as written.
 - KL: the k3 estimator exp(q) - q - 1, q = log pi_ref - log pi_theta, on the same credited transitions
   (an unbiased, non-negative estimate of KL(pi_theta || pi_ref) from tokens drawn by the policy).
@@ -35,6 +36,20 @@ def group_advantages(rewards: torch.Tensor) -> torch.Tensor:
     if rewards.ndim != 2 or rewards.shape[1] < 1:
         raise ValueError(f"rewards: expected (scenes, G >= 1), got {tuple(rewards.shape)}")
     return rewards - rewards.mean(dim=1, keepdim=True)
+
+
+def goal_conditioned_advantages(rewards: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N_g, I) rewards (I drafts per goal) -> advantages (B, N_g, I) of the goal step, A = mean of the
+    goal's drafts - mean of the scene's group, and of the steps after it, A = R - mean of the goal's drafts.
+
+    A baseline may depend on everything decided before the transition it scores without biasing the policy
+    gradient; once the goal is fixed, the other goals' rewards say nothing about the drafting and AutoEdit
+    tokens, so their baseline is the goal's own mean."""
+    if rewards.ndim != 3 or rewards.shape[2] < 1:
+        raise ValueError(f"rewards: expected (scenes, goals, drafts per goal), got {tuple(rewards.shape)}")
+    per_goal = rewards.mean(dim=2, keepdim=True)
+    goal = (per_goal - rewards.mean(dim=(1, 2), keepdim=True)).expand_as(rewards)
+    return goal, rewards - per_goal
 
 
 def credited_transitions(changed: torch.Tensor, phases: Sequence[str], credit_edit: bool) -> torch.Tensor:
@@ -76,7 +91,8 @@ def clipped_objective(log_prob: torch.Tensor, old_log_prob: torch.Tensor, advant
                       lambda_kl: float = 0.0) -> ObjectiveTerms:
     """Eq. 2 over R = B * G rollout rows. log_prob (R, S, L) log pi_theta of each committed token given the
     previous state (with gradients), old_log_prob and ref_log_prob the same under pi_old and pi_ref (no
-    gradients), advantages (R,), credit (R, S, L) bool from `credited_transitions`."""
+    gradients), advantages (R,) one per rollout or (R, S) one per transition, credit (R, S, L) bool from
+    `credited_transitions`."""
     if not clip_eps > 0:
         raise ValueError(f"rl.clip_eps: expected > 0, got {clip_eps}")
     if lambda_kl < 0:
@@ -89,8 +105,9 @@ def clipped_objective(log_prob: torch.Tensor, old_log_prob: torch.Tensor, advant
     for name, t in shapes.items():
         if t.shape != log_prob.shape:
             raise ValueError(f"{name}: expected shape {tuple(log_prob.shape)}, got {tuple(t.shape)}")
-    if advantages.shape != log_prob.shape[:1]:
-        raise ValueError(f"advantages: expected ({log_prob.shape[0]},), got {tuple(advantages.shape)}")
+    if advantages.shape not in (log_prob.shape[:1], log_prob.shape[:2]):
+        raise ValueError(f"advantages: expected ({log_prob.shape[0]},) or {tuple(log_prob.shape[:2])}, got "
+                         f"{tuple(advantages.shape)}")
     n_positions = log_prob.shape[-1]
     zero = torch.zeros((), dtype=log_prob.dtype, device=log_prob.device)
 
@@ -98,7 +115,7 @@ def clipped_objective(log_prob: torch.Tensor, old_log_prob: torch.Tensor, advant
         return torch.where(credit, per_token, zero).sum(dim=(1, 2)).div(n_positions).mean()
 
     ratio = torch.exp(log_prob - old_log_prob)
-    adv = advantages.to(log_prob.dtype)[:, None, None]
+    adv = advantages.to(log_prob.dtype).reshape(*advantages.shape, *(1,) * (3 - advantages.ndim))
     clipped = ratio.clamp(1.0 - clip_eps, 1.0 + clip_eps)
     policy = -average(torch.minimum(ratio * adv, clipped * adv))
     kl = average(k3_kl(log_prob, ref_log_prob)) if ref_log_prob is not None else zero

@@ -5,8 +5,16 @@ One step:
    each (pipeline.rl.rollout), with the current policy as pi_old;
 2. rewards: the PDMS of each final post-edit trajectory from the reward workers (RewardPool), awaited in a
    background thread while the frozen reference (the SFT checkpoint) scores the same transitions;
-3. A_g = R_g - group mean, then rl.inner_steps AdamW updates of eq. 2 (pipeline.rl.objective) on the batch.
-   pi_old's log-probabilities are the first update's own, detached, so that pass runs at ratio exactly 1.
+3. advantages, then rl.inner_steps AdamW updates of eq. 2 (pipeline.rl.objective) on the batch. pi_old's
+   log-probabilities are the first update's own, detached, so that pass runs at ratio exactly 1.
+
+Advantages: rl.baseline=group is eq. 16 for every transition, A_g = R_g - group mean. The default,
+rl.baseline=goal (with rl.credit_goal, the decision as transition 0), gives the goal step A = its goal's mean
+reward - the group mean and the drafting and AutoEdit steps A = R_g - the mean of their goal's drafts. Measured on
+NGSIM with the tiny planner, nearly all of a group's reward spread is between goals (drafts of one goal score
+alike), so eq. 16 puts the goal's merit on drafting tokens that cannot change it: the drafter for worse goals is
+pushed away from coherent drafts, and greedy PDMS fell on the very scenes trained on; the goal-conditioned
+baseline (unbiased: a baseline may depend on what was decided before) raised it.
 
 The policy stays in eval mode (no dropout): pi_theta is then the very function the rollouts were drawn from.
 Scene order and step k's sampling are functions of (rl.seed, k), and the checkpoint holds the weights, the
@@ -45,7 +53,9 @@ from pipeline.config import Config, flat_params, to_dict
 from pipeline.decode.evaluation import evaluate, resolve_device
 from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.model.planner import Planner
-from pipeline.rl.objective import clipped_objective, credited_transitions, group_advantages
+from pipeline.rl.objective import (
+    GOAL_PHASE, clipped_objective, credited_transitions, goal_conditioned_advantages, group_advantages,
+)
 from pipeline.rl.rollout import Rollouts, sample_rollouts, transition_log_probs
 from pipeline.scene import Sample
 from pipeline.training.checkpoint import load_planner, read_checkpoint
@@ -54,8 +64,9 @@ RL_STATE = "rl_state"
 CHECKPOINT = "last.ckpt"
 # Settings that decide what a step computes: a resumed run must share them (rl.steps may grow).
 RESUME_KEYS = ("data.out", "decode", "rl.n_goals", "rl.drafts_per_goal", "rl.temperature", "rl.scenes_per_step",
-               "rl.seed", "rl.shuffle_buffer", "rl.credit_edit", "rl.credit_goal", "rl.clip_eps", "rl.lambda_kl", "rl.inner_steps",
-               "rl.lr", "rl.weight_decay", "rl.grad_clip")
+               "rl.seed", "rl.shuffle_buffer", "rl.credit_edit", "rl.credit_goal", "rl.baseline", "rl.clip_eps",
+               "rl.lambda_kl", "rl.inner_steps", "rl.lr", "rl.weight_decay", "rl.grad_clip")
+BASELINES = ("group", "goal")
 CURVE_COLUMNS = ("step", "reward_mean", "reward_group_std", "kl", "clip_fraction", "edit_tokens")
 
 
@@ -122,8 +133,9 @@ def rl_step(policy: Planner, reference: Planner | None, optimizer: torch.optim.O
 
     record = rollouts.record
     reward = torch.as_tensor(scores["pdms"], dtype=torch.float32, device=record.states.device)
-    advantages = group_advantages(reward).flatten()
-    credit = credited_transitions(*rollouts.transitions(bool(rl.credit_goal)), bool(rl.credit_edit))
+    changed, phases = rollouts.transitions(bool(rl.credit_goal))
+    credit = credited_transitions(changed, phases, bool(rl.credit_edit))
+    advantages = transition_advantages(reward, rollouts, phases, str(rl.baseline))
     inner = optimise(policy, optimizer, rollouts, advantages, credit, ref_log_prob, cfg)
     t4 = time.perf_counter()
 
@@ -155,6 +167,17 @@ def rl_step(policy: Planner, reference: Planner | None, optimizer: torch.optim.O
     }
     metrics["reward_wait_share"] = metrics["time_reward_wait_s"] / metrics["time_step_s"]
     return metrics
+
+
+def transition_advantages(reward: torch.Tensor, rollouts: Rollouts, phases: tuple[str, ...],
+                          baseline: str) -> torch.Tensor:
+    """(B, G) rewards -> (R,) group advantages (baseline=group), or (R, S') per transition (baseline=goal)."""
+    if baseline == "group":
+        return group_advantages(reward).flatten()
+    goals = rollouts.plans.goals.n_goals
+    goal, later = goal_conditioned_advantages(reward.reshape(rollouts.n_scenes, goals, -1))
+    is_goal = torch.tensor([p == GOAL_PHASE for p in phases], device=reward.device)
+    return torch.where(is_goal[None, :], goal.flatten()[:, None], later.flatten()[:, None])
 
 
 def optimise(policy: Planner, optimizer: torch.optim.Optimizer, rollouts: Rollouts, advantages: torch.Tensor,
@@ -258,6 +281,7 @@ def check_settings(cfg: Config) -> None:
         ("grad_clip", rl.grad_clip >= 0, ">= 0"), ("weight_decay", rl.weight_decay >= 0, ">= 0"),
         ("checkpoint_every", rl.checkpoint_every >= 1, ">= 1"), ("eval_samples", rl.eval_samples >= 0, ">= 0"),
         ("shuffle_buffer", rl.shuffle_buffer >= 1, ">= 1"), ("torch_threads", rl.torch_threads >= 0, ">= 0"),
+        ("baseline", rl.baseline in BASELINES, f"one of {BASELINES}"),
     ]:
         if not ok:
             raise ValueError(f"rl.{name}={getattr(rl, name)}: expected {expected}")
