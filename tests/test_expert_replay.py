@@ -273,7 +273,7 @@ def check_invariant(cases, surface_types) -> tuple[int, dict[str, int]]:
     return held, excluded
 
 
-# Real NGSIM windows of each location with few vehicles, so that the test runs in seconds (about 80 samples).
+# Real NGSIM windows of each location with few vehicles, so that the test runs in seconds (about 100 samples).
 NGSIM_WINDOWS = ("USA_US101-14_1_T-1", "USA_Lanker-1_2_T-1", "USA_Peach-4_3_T-1", "USA_Peach-4_4_T-1")
 
 
