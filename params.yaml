@@ -70,6 +70,8 @@ model:
   image_height: 64
   image_width: 128
   instruction_tokens: 16
+  coordinate_frequencies: 32
+  coordinate_peak: true
 loss:
   use_dlm: true
   use_sap: true
@@ -84,7 +86,7 @@ loss:
 train:
   max_steps: 300
   batch_size: 16
-  lr: 0.0003
+  lr: 0.001
   weight_decay: 0.01
   warmup_steps: 20
   min_lr_ratio: 0.1

@@ -102,6 +102,9 @@ class ModelConfig:
     image_height: int = 64  # camera images the ViT takes; must match the shards' cameras (data.render)
     image_width: int = 128
     instruction_tokens: int = 16  # instruction words kept (padded / truncated to this many)
+    # Fourier features of each bin centre in the action embedding and head (pipeline.model.coordinates); 0 = off
+    coordinate_frequencies: int = 32
+    coordinate_peak: bool = True  # a regressed Gaussian peak over each axis's bins in the head; false = off
 
 
 @dataclass
@@ -122,7 +125,7 @@ class LossConfig:
 class TrainConfig:
     max_steps: int = 300  # optimizer steps (the default data/shards run takes a few minutes on a 2-core CPU)
     batch_size: int = 16  # samples per step and per device
-    lr: float = 3.0e-4  # AdamW peak learning rate
+    lr: float = 1.0e-3  # AdamW peak learning rate (the tiny model with coordinate features: 1e-3 beat 3e-4 on NGSIM)
     weight_decay: float = 0.01  # on weight matrices and embeddings, not on biases and norms
     warmup_steps: int = 20  # linear warmup, then cosine decay to min_lr_ratio * lr at max_steps
     min_lr_ratio: float = 0.1

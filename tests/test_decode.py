@@ -1,5 +1,6 @@
 """Decision - draft - reflect decoding: NMS, goal proposal, drafting, AutoEdit, the batched loop and its record."""
 
+import dataclasses
 import math
 
 import pytest
@@ -26,9 +27,13 @@ SAMPLED = DecodeConfig(n_goals=3, top_k=24, nms_radius_m=1.2, s_draft=4, k_edit=
                        temperature=1.5, greedy=False)
 
 
-def small_planner(seed: int = 0, dtype: torch.dtype = torch.float32) -> Planner:
+def small_planner(seed: int = 0, dtype: torch.dtype = torch.float32, coordinates: bool = True) -> Planner:
+    """`coordinates=False`: the plain action embedding table and output layer (no coordinate features/peak)."""
     torch.manual_seed(seed)
-    return Planner(resolve_spec(SMALL_MODEL), TrajectoryTokenizer(SMALL_TOKENS)).to(dtype).eval()
+    spec = resolve_spec(SMALL_MODEL)
+    if not coordinates:
+        spec = dataclasses.replace(spec, coordinate_frequencies=0, coordinate_peak=False)
+    return Planner(spec, TrajectoryTokenizer(SMALL_TOKENS)).to(dtype).eval()
 
 
 def random_inputs(planner: Planner, b: int, seed: int = 0) -> PlannerInputs:
@@ -53,7 +58,7 @@ def token_map_planner(target: torch.Tensor, scale: float = 0.5) -> Planner:
     target[v] the logit scale * sqrt(d) and every other id 0 (attention and FFN outputs zeroed, so each action
     position's state is its own one-hot embedding, which the head reads out as target's row). At the default
     scale the predicted token is the argmax but with p ~ 0.5, below any usual edit threshold."""
-    planner = small_planner()
+    planner = small_planner(coordinates=False)
     tok, d = planner.tokenizer, planner.spec.d_model
     assert tok.vocab_size <= d
     with torch.no_grad():

@@ -71,12 +71,18 @@ def test_rescale_keeps_stops_and_stopped_tails():
     torch.testing.assert_close(out[:, 0], torch.tensor([1.0, 2.0, 2.5] + [2.5] * 5, dtype=torch.float64))
 
 
+def step_headings(xy: torch.Tensor) -> torch.Tensor:
+    """(1, K, 2) -> (K,) direction of each step origin -> z_1 -> ... -> z_K."""
+    d = torch.diff(torch.cat([torch.zeros_like(xy[:, :1]), xy], dim=1), dim=1)[0]
+    return torch.atan2(d[:, 1], d[:, 0])
+
+
 def test_perturbations_keep_smoothness():
     xy = arc(radius=25.0, speed=9.0)[None]
-    dh = headings_from_waypoints(xy)[0].diff()  # constant turn per step on the expert's circle
+    dh = step_headings(xy).diff()  # constant turn per step on the expert's circle
     for beta in (0.7, 1.3):
         out = rescale_progress(xy, torch.tensor([beta], dtype=torch.float64))
-        dh_out = headings_from_waypoints(out)[0].diff()
+        dh_out = step_headings(out).diff()
         # The turn per step scales with progress and stays even (no kinks); past the end (beta > 1) the path
         # goes straight, so the turn can only drop there.
         assert float(dh_out.max()) <= beta * float(dh.max()) * 1.01
@@ -88,7 +94,7 @@ def test_perturbations_keep_smoothness():
     # A rotation keeps every step length and every turn: the shape is the expert's, only its heading moves.
     torch.testing.assert_close(torch.linalg.vector_norm(rotated.diff(dim=1), dim=-1),
                                torch.linalg.vector_norm(xy.diff(dim=1), dim=-1))
-    torch.testing.assert_close(headings_from_waypoints(rotated)[0].diff(), dh)
+    torch.testing.assert_close(step_headings(rotated).diff(), dh)
 
 
 def test_rotation_turns_the_endpoint_by_alpha():

@@ -87,14 +87,25 @@ def test_range_must_be_whole_bins():
         TrajectoryTokenizer(TokenConfig(y_min=1.0, y_max=1.0))
 
 
-def test_headings_from_consecutive_waypoints():
+def test_headings_from_neighbouring_waypoints():
+    # Origin, then z1 ... z8; heading i is the chord z_{i-1} -> z_{i+1}, the last z7 -> z8.
     xy = torch.tensor([[1.0, 1.0], [1.0, 2.0], [1.0, 2.0], [0.0, 2.0], [0, 2], [0, 2], [0, 2], [0, 2]])
     h = headings_from_waypoints(xy)
-    assert h.tolist() == pytest.approx([math.pi / 4, math.pi / 2, math.pi / 2, math.pi] + [math.pi] * 4)
+    assert h.tolist() == pytest.approx([math.atan2(2, 1), math.pi / 2, math.pi, math.pi] + [math.pi] * 4)
     # A stopped ego keeps heading 0 (its own heading at t0) until it moves.
     still = torch.zeros(8, 2)
     still[5:] = torch.tensor([[0.0, 1.0], [0.0, 2.0], [0.0, 3.0]])
-    assert headings_from_waypoints(still).tolist() == pytest.approx([0.0] * 5 + [math.pi / 2] * 3)
+    assert headings_from_waypoints(still).tolist() == pytest.approx([0.0] * 4 + [math.pi / 2] * 4)
+
+
+def test_headings_are_the_tangents_of_a_uniform_arc():
+    # Waypoints every 0.1 rad on a circle of radius 20 m through the origin, tangent to the ego's heading there:
+    # the tangent at angle phi is phi, which central chords recover exactly (the last, one-sided, lags 0.05).
+    phi = 0.1 * torch.arange(1, 9, dtype=torch.float64)
+    xy = torch.stack([20 * phi.sin(), 20 * (1 - phi.cos())], dim=-1)
+    h = headings_from_waypoints(xy)
+    assert h[:-1].tolist() == pytest.approx(phi[:-1].tolist(), abs=1e-12)
+    assert float(h[-1]) == pytest.approx(0.75, abs=1e-12)
 
 
 def test_to_poses_adds_heading():
@@ -102,7 +113,9 @@ def test_to_poses_adds_heading():
     xy = torch.stack([torch.linspace(0.25, 2.25, 8), torch.zeros(8) + 0.25], dim=-1)
     poses = tok.to_poses(tok.tokenize(xy).tokens)
     assert poses.shape == (8, 3)
-    assert poses[:, 2].tolist() == pytest.approx([math.atan2(0.25, 0.25)] + [0.0] * 7, abs=1e-6)
+    centres = tok.detokenize(tok.tokenize(xy).tokens).double()
+    first = math.atan2(float(centres[1, 1]), float(centres[1, 0]))  # chord origin -> z2
+    assert poses[:, 2].tolist() == pytest.approx([first] + [0.0] * 7, abs=1e-6)
 
 
 def test_axis_log_probs_and_goal_posterior():

@@ -13,6 +13,7 @@ from torch import nn
 
 from pipeline.config import Config
 from pipeline.model.backbone import PlannerBlock, attention_mask, prompt_mask
+from pipeline.model.coordinates import CoordinateEmbedding, CoordinateHead
 from pipeline.model.inputs import EGO_FEATURES, PAD, WORDS, PlannerInputs, cameras_to_float
 from pipeline.model.kv import PromptCache
 from pipeline.model.spec import ModelSpec, resolve_spec
@@ -29,14 +30,15 @@ class Planner(nn.Module):
         self.camera_encoder = CameraEncoder(spec)
         self.instruction_emb = nn.Embedding(len(WORDS), d)
         self.ego_proj = nn.Linear(EGO_FEATURES, d)
-        self.action_emb = nn.Embedding(tokenizer.vocab_size, d)
+        self.action_emb = CoordinateEmbedding(tokenizer, d, spec.coordinate_frequencies)
         self.pos_emb = nn.Parameter(torch.zeros(spec.prompt_length + ACTION_TOKENS, d))
         last = spec.n_layers - 1
         self.blocks = nn.ModuleList(PlannerBlock(spec, prompt_ffn=i < last) for i in range(spec.n_layers))
         self.final_norm = nn.RMSNorm(d)
-        self.action_head = nn.Linear(d, tokenizer.vocab_size, bias=False)
+        self.action_head = CoordinateHead(tokenizer, d, spec.coordinate_frequencies, spec.coordinate_peak)
         self.register_buffer("vocab_valid", tokenizer.position_vocab_mask(), persistent=False)
         self.apply(_init_weights)
+        self.action_head.reset_peak()
         for p in (self.pos_emb, self.camera_encoder.patch_pos, self.camera_encoder.camera_emb,
                   self.camera_encoder.time_emb):
             nn.init.normal_(p, std=0.02)

@@ -41,6 +41,8 @@ class ModelSpec:
     image_height: int
     image_width: int
     instruction_tokens: int
+    coordinate_frequencies: int
+    coordinate_peak: bool
 
     @property
     def patch_grid(self) -> tuple[int, int]:
@@ -76,8 +78,11 @@ def resolve_spec(cfg: ModelConfig) -> ModelSpec:
         values[f.name] = v
     spec = ModelSpec(**values)
     for name, value in values.items():
-        if name != "dropout" and value <= 0:
+        if name not in ("dropout", "coordinate_frequencies", "coordinate_peak") and value <= 0:
             raise ValueError(f"model.{name}: expected a positive value, got {value}")
+    if spec.coordinate_frequencies < 0:
+        raise ValueError(f"model.coordinate_frequencies: expected >= 0 (0 = plain embedding and head), "
+                         f"got {spec.coordinate_frequencies}")
     if not 0.0 <= spec.dropout < 1.0:
         raise ValueError(f"model.dropout: expected a probability in [0, 1), got {spec.dropout}")
     for d_name, h_name in (("d_model", "n_heads"), ("vit_d_model", "vit_heads")):
