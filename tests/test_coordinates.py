@@ -47,12 +47,11 @@ def test_features_are_not_saved_with_the_weights():
     assert set(emb.state_dict()) == {"weight", "coord.weight"}  # features are rebuilt from the tokenizer
 
 
-def _neighbour_gain(frequencies: int, peak: bool = False) -> tuple[float, float]:
+def _neighbour_gain(frequencies: int) -> tuple[float, float]:
     """Fit the head to put one x bin first from a fixed hidden state; -> (gain in log p of the bin 0.25 m away,
     gain in log p of a bin 10 m away)."""
     torch.manual_seed(0)
-    head = CoordinateHead(TOK, 32, frequencies, peak)
-    head.reset_peak()
+    head = CoordinateHead(TOK, 32, frequencies, peak=False)
     h = torch.randn(1, 32)
     target = TOK.n_x // 2
 
@@ -70,9 +69,9 @@ def _neighbour_gain(frequencies: int, peak: bool = False) -> tuple[float, float]
 
 
 def test_learning_one_bin_raises_its_neighbours_only_with_coordinate_features():
-    # The fit concentrates mass on the target, so every other bin loses log p; with coordinate features the
-    # adjacent bin loses far less than a distant one (measured: -1.6 vs -18.5), without them about as much as
-    # any other bin (-3.6 vs -3.5: only the random initial probabilities differ).
+    # The fit concentrates mass on the target; with coordinate features the adjacent bin rises with it while a
+    # distant one falls (measured: +0.7 vs -18.4), without them both fall about alike (-3.6 vs -3.5: only the
+    # random initial probabilities differ).
     near, far = _neighbour_gain(16)
     assert near > far + 10.0
     near_plain, far_plain = _neighbour_gain(0)
