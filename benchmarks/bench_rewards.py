@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import ray
 
+from machine_record import machine_record
 from pipeline.config import load_config
 from pipeline.io import atomic_write_json
 from pipeline.pdms import Scorer
@@ -115,9 +115,7 @@ def main() -> None:
         "setup": {"steps": args.steps, "scenes_per_step": cfg.rl.scenes_per_step, "candidates_per_scene": group,
                   "reward_chunk_scenes": cfg.rl.reward_chunk_scenes, "reward_worker_cpus_reserved": worker_cpus,
                   "scene": "pipeline.pdms.synthetic.busy_road"},
-        "machine": {"cpus": os.cpu_count(), "load_avg_1min_at_start": load_at_start,
-                    "load_avg_1min_at_end": os.getloadavg()[0],
-                    "platform": platform.platform(), "python": platform.python_version()},
+        "machine": machine_record(load_at_start),
     }
     atomic_write_json(OUT, report)
     for name, f in figures.items():

@@ -19,7 +19,6 @@ import argparse
 import concurrent.futures
 import itertools
 import os
-import platform
 import tempfile
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import numpy as np
 import ray
 import torch
 
+from machine_record import machine_record
 from pipeline.config import load_config
 from pipeline.decode.evaluation import resolve_device
 from pipeline.io import atomic_write_json
@@ -133,9 +133,7 @@ def main() -> None:
                   "s_draft": cfg.decode.s_draft, "k_edit": cfg.decode.k_edit, "inner_steps": cfg.rl.inner_steps,
                   "lambda_kl": cfg.rl.lambda_kl, "reward_worker_cpus_reserved": cpus,
                   "torch_threads": torch.get_num_threads(), "device": str(device)},
-        "machine": {"cpus": os.cpu_count(), "load_avg_1min_at_start": load_at_start,
-                    "load_avg_1min_at_end": os.getloadavg()[0],
-                    "platform": platform.platform(), "python": platform.python_version()},
+        "machine": machine_record(load_at_start),
     }
     atomic_write_json(OUT, report)
     for name, f in result.items():

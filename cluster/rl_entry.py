@@ -41,7 +41,7 @@ def main(argv: list[str]) -> int | None:
     if str(root) not in sys.path:
         sys.path.insert(0, str(root))
     os.chdir(root)
-    from pipeline.rl.train import main as train_main
+    from stages.rl import main as train_main
 
     return train_main(argv)
 

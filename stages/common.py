@@ -1,10 +1,23 @@
-"""What every stage does first: parse `key=value` overrides into a validated Config."""
+"""What every stage shares: `key=value` overrides into a validated Config, and bad input as a one-line error."""
 
 from __future__ import annotations
 
 import sys
+from contextlib import contextmanager
+from typing import Iterator
 
 from pipeline.config import Config, ConfigError, load_config
+
+
+@contextmanager
+def exit_on(errors: type[BaseException] | tuple[type[BaseException], ...], code: int) -> Iterator[None]:
+    """Turn `errors` raised in the block into `error: <message>` on stderr and exit status `code`: the messages
+    name the file, field or setting at fault, a traceback adds nothing for the user."""
+    try:
+        yield
+    except errors as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(code) from None
 
 
 def parse_args(argv: list[str] | None = None) -> Config:
@@ -12,8 +25,5 @@ def parse_args(argv: list[str] | None = None) -> Config:
     if any(a in ("-h", "--help") for a in args):
         print("usage: python -m stages.<name> [key=value ...]   (keys: see params.yaml)")
         raise SystemExit(0)
-    try:
+    with exit_on(ConfigError, 2):
         return load_config(args)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None

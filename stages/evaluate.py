@@ -19,7 +19,7 @@ from data_prep import shards
 from pipeline.config import Config
 from pipeline.decode.evaluation import resolve_device
 from pipeline.decode.report import Report, first_samples, run_report, sweeps_to_run
-from stages.common import parse_args
+from stages.common import exit_on, parse_args
 
 
 def _log_run(cfg: Config, report: Report, seconds: float) -> None:
@@ -43,13 +43,10 @@ def _log_run(cfg: Config, report: Report, seconds: float) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
-    try:
+    with exit_on((ValueError, RuntimeError), 2):
         sweeps_to_run(cfg.eval)
         samples = first_samples(lambda: shards.read_samples(cfg.data.out, "test"), int(cfg.eval.stride))
         device = resolve_device(cfg.eval.device)
-    except (ValueError, RuntimeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
     from pipeline.training.checkpoint import load_planner
 
     planner, _ = load_planner(cfg.eval.checkpoint, map_location=device)

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from data_prep import shards, sources
 from data_prep.errors import DataError, SkipReport
 from pipeline.config import Config, ConfigError, to_dict
-from stages.common import parse_args
+from stages.common import exit_on, parse_args
 
 
 @dataclass
@@ -129,11 +129,8 @@ def main(argv: list[str] | None = None) -> None:
     force = "--force" in args
     cfg = parse_args([a for a in args if a != "--force"])
     start = time.perf_counter()
-    try:
+    with exit_on((DataError, ConfigError), 1):
         manifest = prepare(cfg, force=force)
-    except (DataError, ConfigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(1) from None
     seconds = time.perf_counter() - start
     splits = "; ".join(f"{s}: {manifest['splits'][s]['samples']} samples in {manifest['splits'][s]['shards']} shards"
                        for s in shards.SPLITS)

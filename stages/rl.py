@@ -11,8 +11,33 @@ rl.out/steps.csv, and logs to MLflow. `rl.resume=last` continues a run. See pipe
 from __future__ import annotations
 
 import sys
+import time
 
-from pipeline.rl.train import main
+import torch
+
+from data_prep.errors import DataError
+from pipeline.decode.evaluation import resolve_device
+from pipeline.rl.train import check_settings, train, trainer_threads
+from stages.common import exit_on, parse_args
+
+
+def main(argv: list[str] | None = None) -> None:
+    """`key=value` overrides as in every stage (stages.common.parse_args), then `train`."""
+    cfg = parse_args(argv)
+    with exit_on((ValueError, RuntimeError), 2):
+        check_settings(cfg)
+        resolve_device(cfg.rl.device)
+    torch.set_num_threads(trainer_threads(cfg))
+    start = time.perf_counter()
+    with exit_on((DataError, FileNotFoundError), 1):
+        summary = train(cfg, progress=True)
+    before, after = summary["test_before"], summary["test_after"]
+    for method in ("draft", "autoedit"):
+        print(f"test PDMS {method:>8}: before {before[method]['pdms']:.1f}  after {after[method]['pdms']:.1f}")
+    print(f"{summary['steps']} steps, reward {summary['reward_mean_first_step']:.3f} -> "
+          f"{summary['reward_mean_last_quarter']:.3f} (last quarter) in {time.perf_counter() - start:.0f} s "
+          f"-> {cfg.rl.out}", file=sys.stderr)
+
 
 if __name__ == "__main__":
     main(sys.argv[1:])

@@ -10,21 +10,16 @@ data's content hash to MLflow.
 
 from __future__ import annotations
 
-import sys
-
 from data_prep.errors import DataError
 from pipeline.config import ConfigError
 from pipeline.training.fit import train_sft
-from stages.common import parse_args
+from stages.common import exit_on, parse_args
 
 
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
-    try:
+    with exit_on((DataError, ConfigError), 1):
         result = train_sft(cfg)
-    except (DataError, ConfigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(1) from None
     test = result.metrics["test"]
     shown = ", ".join(f"{k} {test[k]:.4g}" for k in ("total", "token_acc", "ade_m", "fde_m") if k in test)
     print(f"{result.checkpoint}: {result.steps} steps; test split: {shown}")

@@ -110,3 +110,23 @@ def test_peak_starts_flat_and_moves_to_the_data():
         opt.step()
     predicted = TOK.x_centres()[head(h)[:, : TOK.n_x].detach().argmax(-1)].float()
     assert float((predicted - target_m).abs().mean()) < 0.5  # the regressed centre follows the data
+
+
+def test_cached_coordinate_tables_follow_weight_updates_and_casts():
+    emb, head = CoordinateEmbedding(TOK, 16, 4), CoordinateHead(TOK, 16, 4, peak=True)
+    ids, h = torch.tensor([[0, 5, TOK.n_x + 3, TOK.mask_id]]), torch.randn(3, 16)
+
+    def fresh() -> tuple[torch.Tensor, torch.Tensor]:  # with gradients on, nothing is cached
+        with torch.enable_grad():
+            return emb(ids).detach(), head(h).detach()
+
+    with torch.no_grad():
+        for _ in range(2):  # the second call reads the cache
+            torch.testing.assert_close((emb(ids), head(h)), fresh())
+        emb.coord.weight.add_(0.5)
+        head.coord.weight.mul_(-2.0)
+        torch.testing.assert_close((emb(ids), head(h)), fresh())
+        emb.double(), head.double()
+        h = h.double()
+        assert emb(ids).dtype == head(h).dtype == torch.float64
+        torch.testing.assert_close((emb(ids), head(h)), fresh())

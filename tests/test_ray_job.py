@@ -192,9 +192,9 @@ def test_cluster_yaml_passes_the_ray_launcher_schema_local_and_cloud_example():
 
 def test_rl_entry_runs_train_main_from_the_project_root(monkeypatch, tmp_path):
     calls = []
-    fake = types.ModuleType("pipeline.rl.train")
+    fake = types.ModuleType("stages.rl")
     fake.main = lambda argv: calls.append((list(argv), Path.cwd())) or 0
-    monkeypatch.setitem(sys.modules, "pipeline.rl.train", fake)
+    monkeypatch.setitem(sys.modules, "stages.rl", fake)
     monkeypatch.setattr(os, "execv", lambda *a: pytest.fail(f"re-executed although the venv runs: {a}"))
     monkeypatch.setattr(sys, "prefix", str(REPO / ".venv"))
     monkeypatch.chdir(tmp_path)

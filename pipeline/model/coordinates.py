@@ -69,6 +69,19 @@ def _attach_coordinates(module: nn.Module, tokenizer: TrajectoryTokenizer, d_mod
     module.coord = nn.Linear(4 * frequencies, d_model, bias=False) if frequencies else None
     if frequencies:
         module.register_buffer("features", coordinate_features(tokenizer, frequencies), persistent=False)
+    module._table, module._table_key = None, None  # see _coordinate_table
+
+
+def _coordinate_table(module: nn.Module, dtype: torch.dtype) -> torch.Tensor:
+    """`module.coord(features)`, (V, d). Without gradients (decoding calls it at every step, ~0.3 ms each on one
+    CPU thread for `tiny`) it is kept until the projection's weight changes: moved, cast or updated in place."""
+    weight = module.coord.weight
+    if torch.is_grad_enabled() and weight.requires_grad:
+        return module.coord(module.features.to(dtype))
+    key = (weight.data_ptr(), weight._version, dtype)
+    if module._table_key != key:
+        module._table, module._table_key = module.coord(module.features.to(dtype)), key
+    return module._table
 
 
 class CoordinateEmbedding(nn.Embedding):
@@ -82,7 +95,7 @@ class CoordinateEmbedding(nn.Embedding):
         out = super().forward(ids)
         if self.coord is None:
             return out
-        return out + self.coord(self.features.to(out.dtype))[ids]
+        return out + _coordinate_table(self, out.dtype)[ids]
 
 
 class CoordinateHead(nn.Linear):
@@ -105,7 +118,7 @@ class CoordinateHead(nn.Linear):
                 self.peak.bias.copy_(torch.tensor([0.0, math.log(_PEAK_INIT_SHARPNESS)]))
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        weight = self.weight if self.coord is None else self.weight + self.coord(self.features.to(self.weight.dtype))
+        weight = self.weight if self.coord is None else self.weight + _coordinate_table(self, self.weight.dtype)
         logits = F.linear(h, weight)
         if self.peak is None:
             return logits

@@ -21,7 +21,7 @@ Scene order and step k's sampling are functions of (rl.seed, k), and the checkpo
 optimizer and the step history, so a resumed run continues the same sequence. Before the first step and after
 the last, the first rl.eval_samples test scenes are planned greedily and scored by the evaluation stage's code.
 
-    python -m stages.rl [key=value ...]       (or pipeline.rl.train.main(argv), which cluster/rl_entry.py calls)
+    python -m stages.rl [key=value ...]       (or stages.rl.main(argv), which cluster/rl_entry.py calls)
 
 Writes rl.out/last.ckpt (a planner checkpoint that pipeline.training.checkpoint.load_planner and
 stages.evaluate read), rl.out/metrics.json and rl.out/steps.csv; logs params, per-step metrics and both test
@@ -58,7 +58,7 @@ from pipeline.rl.objective import (
 )
 from pipeline.rl.rollout import Rollouts, sample_rollouts, transition_log_probs
 from pipeline.scene import Sample
-from pipeline.training.checkpoint import load_planner, read_checkpoint
+from pipeline.training.checkpoint import load_planner, read_checkpoint, resume_checkpoint
 
 RL_STATE = "rl_state"
 CHECKPOINT = "last.ckpt"
@@ -228,13 +228,7 @@ def _test_metrics(summary: dict, when: str) -> dict[str, float]:
 
 
 def resume_path(cfg: Config) -> Path | None:
-    resume = cfg.rl.resume
-    if not resume:
-        return None
-    path = Path(cfg.rl.out) / CHECKPOINT if resume == "last" else Path(resume)
-    if not path.is_file():
-        raise FileNotFoundError(f"rl.resume={resume}: no checkpoint at {path}")
-    return path
+    return resume_checkpoint(cfg.rl.resume, cfg.rl.out, CHECKPOINT, "rl.resume")
 
 
 def resume_settings(cfg: Config) -> dict:
@@ -381,29 +375,3 @@ def trainer_threads(cfg: Config) -> int:
         return int(cfg.rl.torch_threads)
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     return max(1, cpus - math.ceil(cfg.rl.reward_workers * cfg.rl.reward_worker_cpus))
-
-
-def main(argv: list[str] | None = None) -> None:
-    """`key=value` overrides as in every stage (stages.common.parse_args), then `train`."""
-    from stages.common import parse_args
-
-    cfg = parse_args(argv)
-    try:
-        check_settings(cfg)
-        resolve_device(cfg.rl.device)
-    except (ValueError, RuntimeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    torch.set_num_threads(trainer_threads(cfg))
-    start = time.perf_counter()
-    try:
-        summary = train(cfg, progress=True)
-    except (DataError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(1) from None
-    before, after = summary["test_before"], summary["test_after"]
-    for method in ("draft", "autoedit"):
-        print(f"test PDMS {method:>8}: before {before[method]['pdms']:.1f}  after {after[method]['pdms']:.1f}")
-    print(f"{summary['steps']} steps, reward {summary['reward_mean_first_step']:.3f} -> "
-          f"{summary['reward_mean_last_quarter']:.3f} (last quarter) in {time.perf_counter() - start:.0f} s "
-          f"-> {cfg.rl.out}", file=sys.stderr)

@@ -22,7 +22,7 @@ from data_prep.shards import read_manifest
 from pipeline.config import Config, ConfigError, TrainConfig, flat_params, to_dict
 from pipeline.io import atomic_write_json
 from pipeline.training.callbacks import LossCurve, RunRecord, StepCheckpoints
-from pipeline.training.checkpoint import checkpoint_config, read_checkpoint, RUN_INFO
+from pipeline.training.checkpoint import RUN_INFO, checkpoint_config, read_checkpoint, resume_checkpoint
 from pipeline.training.datamodule import SFTDataModule
 from pipeline.training.module import PlannerModule
 
@@ -57,13 +57,7 @@ def check_train_config(t: TrainConfig) -> None:
 
 
 def resume_path(cfg: Config) -> Path | None:
-    resume = cfg.train.resume
-    if not resume:
-        return None
-    path = Path(cfg.train.out) / LAST if resume == "last" else Path(resume)
-    if not path.is_file():
-        raise ConfigError(f"train.resume={resume!r}: no checkpoint at {path}")
-    return path
+    return resume_checkpoint(cfg.train.resume, cfg.train.out, LAST, "train.resume", missing=ConfigError)
 
 
 def _check_resume(cfg: Config, path: Path, content_hash: str) -> dict:
