@@ -47,7 +47,6 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from data_prep import shards
-from data_prep.errors import DataError
 from data_prep.stream import training_stream
 from pipeline.config import Config, flat_params, to_dict
 from pipeline.decode.evaluation import evaluate, resolve_device
