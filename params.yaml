@@ -83,6 +83,7 @@ loss:
   alpha_max_deg: 8.0
   r_dac: 1.0
   eps_safe: 0.5
+  field_margin: 0.0
 train:
   max_steps: 300
   batch_size: 16

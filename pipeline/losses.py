@@ -6,6 +6,7 @@
   by α about the ego origin); the perturbed tokens are the input, unmasked, and the clean tokens the target.
 - L_field (eqs. 10-11): per waypoint, the product of the x and y marginals on the token grid against the DAC cost
   field of the sample's drivable area, with the log barrier -log(1 - p) C, summed over waypoints and cells.
+  With loss.field_margin > 0 the area is first eroded by that many metres (see eroded_drivable).
 
 The cost field is per sample and is built in the data loader (`TargetBuilder`): 12-18 ms a sample on the
 default 544 x 256 grid with NGSIM maps on a 2-core CPU, about half of it the EDT. The field loss itself never
@@ -182,6 +183,16 @@ def dac_cost_field(drivable: np.ndarray, resolution: float, r_dac: float, eps_sa
     return np.maximum(0.0, r_dac * d_out - eps_safe).astype(np.float32)
 
 
+def eroded_drivable(drivable: np.ndarray, resolution: float, margin: float) -> np.ndarray:
+    """The cells whose centre lies at least `margin` metres inside the drivable area, the edge taken half a cell
+    beyond the last drivable centre; margin 0 returns the area unchanged. Cells on the grid's border count as
+    interior (the area beyond the grid is unknown)."""
+    if margin == 0:
+        return drivable
+    d_in = ndimage.distance_transform_edt(drivable, sampling=resolution) - resolution / 2
+    return d_in >= margin
+
+
 def field_log_barrier(log_px: torch.Tensor, log_py: torch.Tensor, cost: torch.Tensor,
                       series_terms: int = 4, exact_above: float = 0.1) -> torch.Tensor:
     """Eq. 10 per row: sum over waypoints t and cells (i, j) of -log(1 - p_x^t[i] p_y^t[j]) C[i, j].
@@ -233,7 +244,8 @@ class SupervisedTargets:
 
 class TargetBuilder:
     """Samples -> SupervisedTargets, in the data loader: the expert's tokens and, when the field loss is on,
-    each sample's DAC cost field (a sample with no drivable cell on the grid gets field_valid False)."""
+    each sample's DAC cost field (a sample with no drivable cell on the grid, after erosion by
+    loss.field_margin, gets field_valid False)."""
 
     def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig):
         _check_loss_config(cfg)
@@ -257,7 +269,8 @@ def targets_from_samples(samples: Sequence[Sample], tokenizer: TrajectoryTokeniz
     cost = valid = None
     if cfg.use_field:
         rasterize = rasterize or DrivableRasterizer(tokenizer)
-        rasters = [rasterize(s.map, s.key) for s in samples]
+        rasters = [eroded_drivable(rasterize(s.map, s.key), tokenizer.resolution, cfg.field_margin)
+                   for s in samples]
         valid = torch.tensor([r.any() for r in rasters])
         cost = torch.from_numpy(np.stack([
             dac_cost_field(r, tokenizer.resolution, cfg.r_dac, cfg.eps_safe) if r.any()
@@ -273,7 +286,7 @@ def _check_loss_config(cfg: LossConfig) -> None:
     if not 0 < cfg.beta_min <= cfg.beta_max:
         raise ValueError(f"loss.beta_min/beta_max: expected 0 < beta_min <= beta_max, got {cfg.beta_min}, "
                          f"{cfg.beta_max}")
-    for name in ("alpha_max_deg", "lambda_sap", "lambda_field", "r_dac", "eps_safe"):
+    for name in ("alpha_max_deg", "lambda_sap", "lambda_field", "r_dac", "eps_safe", "field_margin"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"loss.{name}: expected >= 0, got {getattr(cfg, name)}")
 

@@ -8,7 +8,8 @@ import torch
 from data_prep.errors import DataError
 from pipeline.config import LossConfig, ModelConfig, TokenConfig
 from pipeline.losses import (
-    DrivableRasterizer, SupervisedObjective, TargetBuilder, arc_lengths, dac_cost_field, field_log_barrier,
+    DrivableRasterizer, SupervisedObjective, TargetBuilder, arc_lengths, dac_cost_field, eroded_drivable,
+    field_log_barrier,
     field_loss, mask_tokens, perturb, rescale_progress, rotate, token_cross_entropy,
 )
 from pipeline.model.inputs import inputs_from_samples
@@ -189,6 +190,37 @@ def test_dac_cost_field_hand_case():
     assert cost[0, np.argmin(np.abs(ys - 2.25))] == pytest.approx(0.5)  # 0.5 m out: 2 * 0.5 - 0.5
     with pytest.raises(ValueError, match="no drivable cell"):
         dac_cost_field(np.zeros((3, 3), bool), 0.5, 1.0, 0.5)
+
+
+def test_eroded_drivable_hand_case():
+    tok = TrajectoryTokenizer(TOKENS)
+    drivable = DrivableRasterizer(tok)(road(y_half=2.0))
+    assert eroded_drivable(drivable, tok.resolution, 0.0) is drivable
+    ys = tok.y_centres().numpy()
+    # Edge at |y| = 2 (half a cell beyond the centres at +-1.75): 1.15 m inside means |y| <= 0.85, on the grid's
+    # centres (0.5 m apart, at +-0.25, +-0.75, ...) |y| <= 0.75.
+    eroded = eroded_drivable(drivable, tok.resolution, 1.15)
+    assert np.array_equal(eroded[10], np.abs(ys) <= 0.75 + 1e-6)
+    assert not eroded_drivable(drivable, tok.resolution, 2.5).any()
+    cost = dac_cost_field(eroded, tok.resolution, r_dac=1.0, eps_safe=0.0)
+    # The outermost drivable centre (y = 1.75) is 1 m from the nearest kept one (0.75): there the ego's side
+    # would overhang the edge; without the margin its cost is 0.
+    assert cost[10, np.argmin(np.abs(ys - 1.75))] == pytest.approx(1.0)
+    assert dac_cost_field(drivable, tok.resolution, 1.0, 0.0)[10, np.argmin(np.abs(ys - 1.75))] == 0
+    assert cost[10, np.argmin(np.abs(ys))] == 0
+
+
+def test_field_margin_reaches_the_targets():
+    tok = TrajectoryTokenizer(TOKENS)
+    s = sample(0)  # a road 6 m wide
+    plain = TargetBuilder(tok, LossConfig(eps_safe=0.0))([s])
+    margin = TargetBuilder(tok, LossConfig(eps_safe=0.0, field_margin=1.15))([s])
+    assert bool(plain.field_valid[0]) and bool(margin.field_valid[0])
+    assert (margin.cost >= plain.cost).all() and (margin.cost > plain.cost).any()
+    narrow = TargetBuilder(tok, LossConfig(field_margin=3.5))([s])
+    assert not bool(narrow.field_valid[0])
+    with pytest.raises(ValueError, match="loss.field_margin"):
+        TargetBuilder(tok, LossConfig(field_margin=-1.0))
 
 
 def _peaked_logits(tok: TrajectoryTokenizer, x_bins: list[int], y_bin: int) -> torch.Tensor:
