@@ -72,6 +72,8 @@ model:
   instruction_tokens: 16
   coordinate_frequencies: 32
   coordinate_peak: true
+  route_points: 0
+  route_spacing: 5.0
 loss:
   use_dlm: true
   use_sap: true

@@ -105,6 +105,10 @@ class ModelConfig:
     # Fourier features of each bin centre in the action embedding and head (pipeline.model.coordinates); 0 = off
     coordinate_frequencies: int = 32
     coordinate_peak: bool = True  # a regressed Gaussian peak over each axis's bins in the head; false = off
+    # Route tokens in the prompt (0 = off, the paper's camera-only prompt): this many points along the sample's route
+    # centreline (map.route, which NAVSIM and PDM-Closed also use), route_spacing metres apart from the ego onward.
+    route_points: int = 0
+    route_spacing: float = 5.0
 
 
 @dataclass

@@ -7,8 +7,11 @@ import torch
 from data_prep.errors import DataError
 from pipeline.config import ModelConfig, TokenConfig, load_config
 from pipeline.model.backbone import attention_mask
+from dataclasses import replace
+
 from pipeline.model.inputs import (
     PAD, UNK, WORD_IDS, PlannerInputs, cameras_to_float, ego_features, encode_instruction, inputs_from_samples,
+    route_features,
 )
 from pipeline.model.planner import Planner, build_planner, parameter_counts
 from pipeline.model.spec import resolve_spec
@@ -281,3 +284,61 @@ def test_cameras_to_float_layout_and_range():
     f = cameras_to_float(cams)
     assert f.shape == (1, 2, 3, 3, 4, 5)
     assert f[0, 1, 2, 1, 3, 4] == 1.0 and f.min() == -1.0 and (f == 1.0).sum() == 1
+
+
+# --- route tokens ----------------------------------------------------------------------------------------------
+
+
+def test_route_features_hand_case():
+    # A route along y = 1 from x = -10 to 20, then a right angle up to (20, 21).
+    route = np.array([[-10.0, 1.0], [20.0, 1.0], [20.0, 21.0]])
+    f, valid = route_features(route, points=9, spacing=5.0)
+    # The ego (origin) projects to x = 0, 10 m along the first leg: points at arc length 0, 5, ..., 40 from
+    # there; 40 m of the route's 50 m lie ahead of the projection, so all 9 are on it.
+    assert valid.all()
+    np.testing.assert_allclose(f[:5, :2] * 10, [[0, 1], [5, 1], [10, 1], [15, 1], [20, 1]], atol=1e-6)
+    np.testing.assert_allclose(f[:4, 2:], [[0, 1]] * 4, atol=1e-6)  # heading 0 on the first leg
+    np.testing.assert_allclose(f[5:9, :2] * 10, [[20, 6], [20, 11], [20, 16], [20, 21]], atol=1e-6)
+    np.testing.assert_allclose(f[5:9, 2:], [[1, 0]] * 4, atol=1e-6)  # heading +90 deg up the second leg
+    short, valid = route_features(route, points=14, spacing=5.0)
+    assert valid.tolist() == [True] * 9 + [False] * 5 and (short[~valid] == 0).all()
+    for empty in (np.zeros((0, 2)), np.array([[3.0, 4.0]]), np.array([[3.0, 4.0], [3.0, 4.0]])):
+        f, valid = route_features(empty, points=3, spacing=5.0)
+        assert not valid.any() and (f == 0).all()
+
+
+ROUTED_MODEL = replace(SMALL_MODEL, route_points=4)
+
+
+def test_route_tokens_extend_the_prompt_and_padding_is_ignored():
+    spec = resolve_spec(ROUTED_MODEL)
+    assert spec.prompt_length == resolve_spec(SMALL_MODEL).prompt_length + 4
+    with pytest.raises(ValueError, match="model.route_points"):
+        resolve_spec(replace(SMALL_MODEL, route_points=-1))
+    torch.manual_seed(0)
+    planner = Planner(spec, TrajectoryTokenizer(SMALL_TOKENS)).eval()
+    base = random_inputs(planner, 2)
+    route = torch.randn(2, 4, 4, generator=torch.Generator().manual_seed(1))
+    valid = torch.tensor([[True, True, False, False], [True, True, True, True]])
+    inputs = replace(base, route=route, route_valid=valid)
+    actions = random_actions(planner.tokenizer, 2)
+    with torch.no_grad():
+        before = planner(inputs, actions)
+        moved_padding = planner(replace(inputs, route=route.masked_fill(~valid[..., None], 7.0)), actions)
+        moved_point = planner(replace(inputs, route=route + 1.0), actions)
+    torch.testing.assert_close(before, moved_padding, rtol=0, atol=1e-6)
+    finite = torch.isfinite(before)
+    assert (before[finite] - moved_point[finite]).abs().max() > 1e-3  # the model reads the valid points
+    with pytest.raises(ValueError, match="route"):
+        planner(base, actions)
+
+
+def test_inputs_from_samples_route_and_bad_route():
+    spec = resolve_spec(ROUTED_MODEL)
+    straight = MapData([], [], np.array([[-5.0, 0.0], [12.0, 0.0]], np.float32), [])
+    batch = inputs_from_samples([replace(_sample(spec), map=straight), _sample(spec)], spec)
+    assert batch.route.shape == (2, 4, 4)
+    assert batch.route_valid.tolist() == [[True, True, True, False], [False] * 4]  # 0, 5, 10 m of 12 m ahead
+    broken = MapData([], [], np.array([[0.0, 0.0], [np.nan, 1.0]], np.float32), [])
+    with pytest.raises(DataError, match="map.route"):
+        inputs_from_samples([replace(_sample(spec), map=broken)], spec)

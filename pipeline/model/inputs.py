@@ -1,4 +1,5 @@
-"""Samples -> the planner's batched prompt inputs: cameras, instruction word ids, ego-state features.
+"""Samples -> the planner's batched prompt inputs: cameras, instruction word ids, ego-state features and, with
+model.route_points > 0, points along the route centreline.
 
 Cameras stay uint8 in the batch (4x less to move between loader workers and to the device); the model turns
 them into floats on the device with `cameras_to_float`.
@@ -11,6 +12,7 @@ from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
+import shapely
 import torch
 
 from data_prep.errors import DataError
@@ -35,6 +37,7 @@ _WORD = re.compile(r"[a-z]+(?:-[a-z]+)?")
 EGO_FEATURES = 10  # per history frame, see ego_features()
 _POS_SCALE, _VEL_SCALE, _ACC_SCALE, _YAW_RATE_SCALE = 10.0, 10.0, 3.0, 0.5  # rough magnitudes -> O(1)
 _F = {name: i for i, name in enumerate(EGO_HISTORY_FIELDS)}
+ROUTE_FEATURES = 4  # per route point: x, y (scaled like positions), sin and cos of the route's direction there
 
 
 def encode_instruction(text: str, length: int) -> np.ndarray:
@@ -63,18 +66,40 @@ def ego_features(history: np.ndarray) -> np.ndarray:
     ).astype(np.float32)
 
 
+def route_features(route: np.ndarray, points: int, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """(R, 2) route centreline in the ego frame -> (points, ROUTE_FEATURES) features and (points,) validity: the
+    route sampled every `spacing` metres from the ego's projection onto it; points past its end are invalid
+    (zeros), as are all points of a route with fewer than 2 distinct vertices."""
+    feats, valid = np.zeros((points, ROUTE_FEATURES), np.float32), np.zeros(points, bool)
+    line = shapely.LineString(route) if len(route) >= 2 else None
+    if line is None or line.length == 0:
+        return feats, valid
+    s = line.project(shapely.Point(0.0, 0.0)) + spacing * np.arange(points)
+    valid = s <= line.length
+    s = s[valid]
+    xy = shapely.get_coordinates(shapely.line_interpolate_point(line, s))
+    ahead = shapely.get_coordinates(shapely.line_interpolate_point(line, np.minimum(s + 0.5, line.length)))
+    behind = shapely.get_coordinates(shapely.line_interpolate_point(line, np.maximum(s - 0.5, 0.0)))
+    yaw = np.arctan2(*(ahead - behind)[:, ::-1].T)
+    feats[valid] = np.c_[xy / _POS_SCALE, np.sin(yaw), np.cos(yaw)]
+    return feats, valid
+
+
 @dataclass(frozen=True)
 class PlannerInputs:
     cameras: torch.Tensor  # (B, 2, 3, H, W, 3) uint8: frames x cams (left-front, front, right-front)
     instruction: torch.Tensor  # (B, L) int64 word ids, PAD-padded
     ego: torch.Tensor  # (B, 4, EGO_FEATURES) float32
+    route: torch.Tensor | None = None  # (B, K, ROUTE_FEATURES) float32 where model.route_points = K > 0
+    route_valid: torch.Tensor | None = None  # (B, K) bool
 
     @property
     def batch_size(self) -> int:
         return self.cameras.shape[0]
 
     def to(self, device: torch.device | str) -> "PlannerInputs":
-        return replace(self, **{k: getattr(self, k).to(device) for k in ("cameras", "instruction", "ego")})
+        fields = ("cameras", "instruction", "ego", "route", "route_valid")
+        return replace(self, **{k: getattr(self, k).to(device) for k in fields if getattr(self, k) is not None})
 
 
 def _check(sample: Sample, spec: ModelSpec) -> None:
@@ -92,17 +117,26 @@ def _check(sample: Sample, spec: ModelSpec) -> None:
         raise DataError(sample.key, "ego_history", f"shape {want}, got {hist.shape}")
     if not np.isfinite(hist).all():
         raise DataError(sample.key, "ego_history", "finite values, got NaN or infinity")
+    route = sample.map.route
+    if spec.route_points and (route.ndim != 2 or route.shape[1] != 2 or not np.isfinite(route).all()):
+        raise DataError(sample.key, "map.route", f"(R, 2) finite points, got shape {route.shape}")
 
 
 def inputs_from_samples(samples: Sequence[Sample], spec: ModelSpec) -> PlannerInputs:
-    """Batch Samples into prompt inputs. Bad cameras or ego history raise DataError naming the sample."""
+    """Batch Samples into prompt inputs. Bad cameras, ego history or route raise DataError naming the sample."""
     for s in samples:
         _check(s, spec)
+    route = route_valid = None
+    if spec.route_points:
+        feats, valid = zip(*(route_features(s.map.route.astype(np.float64), spec.route_points, spec.route_spacing)
+                             for s in samples))
+        route, route_valid = torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(valid))
     return PlannerInputs(
         cameras=torch.from_numpy(np.stack([s.cameras for s in samples])),
         instruction=torch.from_numpy(np.stack([encode_instruction(s.instruction, spec.instruction_tokens)
                                                for s in samples])),
         ego=torch.from_numpy(np.stack([ego_features(s.ego_history.astype(np.float64)) for s in samples])),
+        route=route, route_valid=route_valid,
     )
 
 

@@ -14,7 +14,7 @@ from torch import nn
 from pipeline.config import Config
 from pipeline.model.backbone import PlannerBlock, attention_mask, prompt_mask
 from pipeline.model.coordinates import CoordinateEmbedding, CoordinateHead
-from pipeline.model.inputs import EGO_FEATURES, PAD, WORDS, PlannerInputs, cameras_to_float
+from pipeline.model.inputs import EGO_FEATURES, PAD, ROUTE_FEATURES, WORDS, PlannerInputs, cameras_to_float
 from pipeline.model.kv import PromptCache
 from pipeline.model.spec import ModelSpec, resolve_spec
 from pipeline.model.vit import CameraEncoder
@@ -30,6 +30,7 @@ class Planner(nn.Module):
         self.camera_encoder = CameraEncoder(spec)
         self.instruction_emb = nn.Embedding(len(WORDS), d)
         self.ego_proj = nn.Linear(EGO_FEATURES, d)
+        self.route_proj = nn.Linear(ROUTE_FEATURES, d) if spec.route_points else None
         self.action_emb = CoordinateEmbedding(tokenizer, d, spec.coordinate_frequencies)
         self.pos_emb = nn.Parameter(torch.zeros(spec.prompt_length + ACTION_TOKENS, d))
         last = spec.n_layers - 1
@@ -45,21 +46,28 @@ class Planner(nn.Module):
 
     # --- embeddings -------------------------------------------------------------------------------------
     def embed_prompt(self, inputs: PlannerInputs) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> prompt tokens (B, P, d) [cameras | instruction | ego] and their validity (B, P)."""
+        """-> prompt tokens (B, P, d) [cameras | instruction | ego | route] and their validity (B, P)."""
         spec = self.spec
         if inputs.instruction.shape[1] != spec.instruction_tokens:
             raise ValueError(f"instruction: expected {spec.instruction_tokens} word ids per sample "
                              f"(model.instruction_tokens), got {inputs.instruction.shape[1]}")
         if inputs.ego.shape[1:] != (HISTORY_STEPS, EGO_FEATURES):
             raise ValueError(f"ego: expected (B, {HISTORY_STEPS}, {EGO_FEATURES}), got {tuple(inputs.ego.shape)}")
+        k = spec.route_points
+        if k and (inputs.route is None or inputs.route.shape[1:] != (k, ROUTE_FEATURES)):
+            got = None if inputs.route is None else tuple(inputs.route.shape)
+            raise ValueError(f"route: expected (B, {k}, {ROUTE_FEATURES}) with model.route_points={k}, got {got}")
         dtype = self.pos_emb.dtype
         cams = self.camera_encoder(cameras_to_float(inputs.cameras, dtype))
-        x = torch.cat([cams, self.instruction_emb(inputs.instruction), self.ego_proj(inputs.ego.to(dtype))], 1)
+        parts = [cams, self.instruction_emb(inputs.instruction), self.ego_proj(inputs.ego.to(dtype))]
         words = inputs.instruction != PAD
         cams_valid = words.new_ones(inputs.batch_size, spec.camera_tokens)
         ego_valid = words.new_ones(inputs.batch_size, HISTORY_STEPS)
-        valid = torch.cat([cams_valid, words, ego_valid], dim=1)
-        return x + self.pos_emb[: spec.prompt_length], valid
+        valid = [cams_valid, words, ego_valid]
+        if k:
+            parts.append(self.route_proj(inputs.route.to(dtype)))
+            valid.append(inputs.route_valid)
+        return torch.cat(parts, 1) + self.pos_emb[: spec.prompt_length], torch.cat(valid, dim=1)
 
     def embed_actions(self, action_tokens: torch.Tensor) -> torch.Tensor:
         if action_tokens.ndim != 2 or action_tokens.shape[1] != ACTION_TOKENS:
@@ -136,7 +144,7 @@ def build_planner(cfg: Config) -> Planner:
 _COMPONENTS = (  # (component, parameter-name predicate), first match wins
     ("vit_projection", lambda n: n.startswith("camera_encoder.proj.")),
     ("vit", lambda n: n.startswith("camera_encoder.")),
-    ("prompt_embeddings", lambda n: n.split(".")[0] in ("instruction_emb", "ego_proj", "pos_emb")),
+    ("prompt_embeddings", lambda n: n.split(".")[0] in ("instruction_emb", "ego_proj", "route_proj", "pos_emb")),
     ("action_embedding", lambda n: n.startswith("action_emb.")),
     ("attention", lambda n: ".attn" in n),
     ("action_ffn", lambda n: ".action_ffn" in n),

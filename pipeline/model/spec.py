@@ -43,6 +43,8 @@ class ModelSpec:
     instruction_tokens: int
     coordinate_frequencies: int
     coordinate_peak: bool
+    route_points: int
+    route_spacing: float
 
     @property
     def patch_grid(self) -> tuple[int, int]:
@@ -59,8 +61,8 @@ class ModelSpec:
 
     @property
     def prompt_length(self) -> int:
-        """Camera tokens, then instruction tokens, then one ego-state token per history frame."""
-        return self.camera_tokens + self.instruction_tokens + HISTORY_STEPS
+        """Camera tokens, instruction tokens, one ego-state token per history frame, then the route points."""
+        return self.camera_tokens + self.instruction_tokens + HISTORY_STEPS + self.route_points
 
 
 def resolve_spec(cfg: ModelConfig) -> ModelSpec:
@@ -78,11 +80,13 @@ def resolve_spec(cfg: ModelConfig) -> ModelSpec:
         values[f.name] = v
     spec = ModelSpec(**values)
     for name, value in values.items():
-        if name not in ("dropout", "coordinate_frequencies", "coordinate_peak") and value <= 0:
+        if name not in ("dropout", "coordinate_frequencies", "coordinate_peak", "route_points") and value <= 0:
             raise ValueError(f"model.{name}: expected a positive value, got {value}")
     if spec.coordinate_frequencies < 0:
         raise ValueError(f"model.coordinate_frequencies: expected >= 0 (0 = plain embedding and head), "
                          f"got {spec.coordinate_frequencies}")
+    if spec.route_points < 0:
+        raise ValueError(f"model.route_points: expected >= 0 (0 = no route tokens), got {spec.route_points}")
     if not 0.0 <= spec.dropout < 1.0:
         raise ValueError(f"model.dropout: expected a probability in [0, 1), got {spec.dropout}")
     for d_name, h_name in (("d_model", "n_heads"), ("vit_d_model", "vit_heads")):
