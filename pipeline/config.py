@@ -124,7 +124,8 @@ class LossConfig:
     r_dac: float = 1.0  # cost per metre outside the drivable area
     eps_safe: float = 0.5  # metres of tolerance band
     # Metres the drivable area is eroded by before eq. 11 (0 = the paper's field on the plan's centre points).
-    # The scored ego's half-width (1.15 m) makes the cost grow with how far the ego's side overhangs the edge.
+    # About the ego's half-width (the Pacifica's 1.15 m; NGSIM's vehicles 1.04 m at the median) makes the cost
+    # grow with how far the ego's side overhangs the edge rather than its centre.
     field_margin: float = 0.0
 
 
