@@ -9,8 +9,7 @@ from data_prep.errors import DataError
 from pipeline.config import LossConfig, ModelConfig, TokenConfig
 from pipeline.losses import (
     DrivableRasterizer, SupervisedObjective, TargetBuilder, arc_lengths, dac_cost_field, eroded_drivable,
-    field_log_barrier,
-    field_loss, mask_tokens, perturb, rescale_progress, rotate, token_cross_entropy,
+    field_log_barrier, field_loss, mask_tokens, perturb, rescale_progress, rotate, token_cross_entropy,
 )
 from pipeline.model.inputs import inputs_from_samples
 from pipeline.model.planner import Planner

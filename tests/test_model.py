@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -7,8 +8,6 @@ import torch
 from data_prep.errors import DataError
 from pipeline.config import ModelConfig, TokenConfig, load_config
 from pipeline.model.backbone import attention_mask
-from dataclasses import replace
-
 from pipeline.model.inputs import (
     PAD, UNK, WORD_IDS, PlannerInputs, cameras_to_float, ego_features, encode_instruction, inputs_from_samples,
     route_features,

@@ -54,9 +54,10 @@ class Planner(nn.Module):
         if inputs.ego.shape[1:] != (HISTORY_STEPS, EGO_FEATURES):
             raise ValueError(f"ego: expected (B, {HISTORY_STEPS}, {EGO_FEATURES}), got {tuple(inputs.ego.shape)}")
         k = spec.route_points
-        if k and (inputs.route is None or inputs.route.shape[1:] != (k, ROUTE_FEATURES)):
+        if k and (inputs.route is None or inputs.route_valid is None or inputs.route.shape[1:] != (k, ROUTE_FEATURES)):
             got = None if inputs.route is None else tuple(inputs.route.shape)
-            raise ValueError(f"route: expected (B, {k}, {ROUTE_FEATURES}) with model.route_points={k}, got {got}")
+            raise ValueError(f"route: expected (B, {k}, {ROUTE_FEATURES}) features and (B, {k}) route_valid with "
+                             f"model.route_points={k}, got {got}")
         dtype = self.pos_emb.dtype
         cams = self.camera_encoder(cameras_to_float(inputs.cameras, dtype))
         parts = [cams, self.instruction_emb(inputs.instruction), self.ego_proj(inputs.ego.to(dtype))]
