@@ -134,6 +134,7 @@ eval:
   best_of: 6
   figures: 4
   seed: 0
+  bootstrap_resamples: 2000
   device: auto
   sweep: all
   sweep_samples: 64

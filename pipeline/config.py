@@ -191,7 +191,8 @@ class EvalConfig:
     batch_size: int = 16  # scenes planned together (each with best_of goals); <= pdms.scene_cache_size
     best_of: int = 6  # goals decoded per scene; goal 0 gives the single-trajectory rows, all give best-of-N
     figures: int = 4  # scenes per qualitative figure
-    seed: int = 0  # of the sampling generator when decode.greedy is off
+    seed: int = 0  # of the sampling generator when decode.greedy is off, and of the bootstrap
+    bootstrap_resamples: int = 2000  # resamples of the PDMS-difference intervals (over egos); 0 = none
     device: str = "auto"  # auto (cuda when available) | cpu | cuda | cuda:N
     sweep: str = "all"  # none | draft_edit | goals | all: the inference-budget sweeps (paper Figs. 6-7)
     sweep_samples: int = 64  # test samples the sweeps use (the first ones; 0 = the same as the evaluation)

@@ -79,6 +79,19 @@ def test_evaluation_scores_baselines_like_the_scorer_and_best_of_n_bounds_single
     assert "| SFT + AutoEdit, best-of-3 (oracle) |" in text
     assert 1 <= len(result.goal_figures) <= 2 and 1 <= len(result.edit_figures) <= 2
     assert all(f.sample.cameras is None for f in result.goal_figures)
+    # With resamples: each planner row's difference to each baseline, its mean that of the table's rows and
+    # its interval around it; every scene here is its own log, so its own cluster.
+    paired = result.summary(resamples=300)
+    for method in ("draft", "autoedit", "best_of_3"):
+        for base in BASELINES:
+            d = paired[f"{method}_vs_{base}"]
+            assert d["mean"] == pytest.approx(paired[method]["pdms"] - paired[base]["pdms"])
+            assert d["low"] <= d["mean"] <= d["high"] and d["clusters"] == 4
+    assert "draft_vs_human" not in summary
+    text = table(paired, "SFT", 3)
+    c = paired["draft_vs_constant_velocity"]
+    assert f"| SFT draft | {paired['draft_vs_human']['mean']:+.1f} [" in text
+    assert f"{c['mean']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}]" in text
 
 
 def test_sweeps_agree_with_the_main_evaluation(tmp_path):
@@ -127,6 +140,8 @@ def test_report_rejects_bad_sweep_settings_before_any_work(tmp_path):
         run_report(small_planner(), first_samples(lambda: iter([])), config(tmp_path, sweep="everything"))
     with pytest.raises(ValueError, match="eval.sweep_steps"):
         run_report(small_planner(), first_samples(lambda: iter([])), config(tmp_path, sweep_steps=15))
+    with pytest.raises(ValueError, match="eval.bootstrap_resamples"):
+        run_report(small_planner(), first_samples(lambda: iter(scenes(1))), config(tmp_path, bootstrap_resamples=-1))
 
 
 def test_first_samples_takes_every_stride_th_sample():

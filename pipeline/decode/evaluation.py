@@ -19,6 +19,7 @@ import torch
 from omegaconf import OmegaConf
 
 from pipeline.baselines import BASELINE_LABELS, BASELINES, METRICS, baseline_plans, markdown_table, summarise
+from pipeline.bootstrap import cluster_bootstrap_mean
 from pipeline.config import Config, DecodeConfig, PDMSConfig
 from pipeline.decode.plan import Plans, plan_cached
 from pipeline.model.inputs import inputs_from_samples
@@ -166,12 +167,25 @@ class Evaluation:
     def methods(self) -> tuple[str, ...]:
         return (*BASELINES, "draft", "autoedit", f"best_of_{self.best_of}")
 
-    def summary(self) -> dict:
-        """Means x100 per method and the sample count (pipeline.baselines.summarise), plus decoding counts."""
+    @property
+    def planner_methods(self) -> tuple[str, ...]:
+        return self.methods[len(BASELINES):]
+
+    def summary(self, resamples: int = 0, seed: int = 0) -> dict:
+        """Means x100 per method and the sample count (pipeline.baselines.summarise), plus decoding counts.
+        With resamples > 0, also "<planner row>_vs_<baseline>": the mean per-scene PDMS difference x100 and its
+        95% interval from a bootstrap over egos (each log's ego is one cluster; pipeline.bootstrap)."""
         out = summarise(self.rows, self.methods)
         out["goals_valid_mean"] = float(np.mean(self.goals_valid))
         out["autoedit_changed_scenes"] = float(np.mean(np.asarray(self.edited_tokens) > 0))
         out["autoedit_tokens_mean"] = float(np.mean(self.edited_tokens))
+        if resamples > 0:
+            clusters = [key.rsplit("|", 1)[0] for key in self.keys]  # source|log|ego, without the time
+            for method in self.planner_methods:
+                for base in BASELINES:
+                    diff = [r[method]["pdms"] - r[base]["pdms"] for r in self.rows]
+                    out[difference_key(method, base)] = cluster_bootstrap_mean(
+                        diff, clusters, resamples, seed=seed).as_dict(100.0)
         return out
 
 
@@ -185,7 +199,7 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
     ev, g = cfg.eval, int(cfg.eval.best_of)
     if g < 1:
         raise ValueError(f"eval.best_of: expected >= 1, got {g}")
-    _check_batch(cfg)
+    _check_eval_settings(cfg)
     decode = decode_config(cfg.decode, n_goals=g)
     runner = ScenePlanner(planner, int(ev.seed), bool(decode.greedy))
     result = Evaluation(best_of=g)
@@ -224,7 +238,10 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
     return result
 
 
-def _check_batch(cfg: Config) -> None:
+def _check_eval_settings(cfg: Config) -> None:
+    if cfg.eval.bootstrap_resamples < 0:
+        raise ValueError(f"eval.bootstrap_resamples: expected >= 0 (0 = no intervals), got "
+                         f"{cfg.eval.bootstrap_resamples}")
     if cfg.eval.batch_size < 1:
         raise ValueError(f"eval.batch_size: expected >= 1 scenes, got {cfg.eval.batch_size}")
     if cfg.pdms.processes <= 1 and cfg.eval.batch_size > cfg.pdms.scene_cache_size:
@@ -232,8 +249,24 @@ def _check_batch(cfg: Config) -> None:
                          f"({cfg.pdms.scene_cache_size}), or each scene's PDM-Closed rollout is computed twice")
 
 
+def difference_key(method: str, baseline: str) -> str:
+    return f"{method}_vs_{baseline}"
+
+
 def table(summary: dict, label: str, best_of: int) -> str:
-    return markdown_table(summary, method_labels(label, best_of))
+    """The NAVSIM-style table; below it, when the summary has them, the PDMS differences to each baseline."""
+    labels = method_labels(label, best_of)
+    text = markdown_table(summary, labels)
+    planners = [m for m in labels if m not in BASELINES]
+    if difference_key(planners[0], BASELINES[0]) not in summary:
+        return text
+    lines = ["", "| PDMS difference, 95% interval (bootstrap over egos) | "
+             + " | ".join(f"vs {BASELINE_LABELS[b]}" for b in BASELINES) + " |", "|---|" + "---:|" * len(BASELINES)]
+    for m in planners:
+        cells = [summary[difference_key(m, b)] for b in BASELINES]
+        lines.append(f"| {labels[m]} | " + " | ".join(f"{c['mean']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}]"
+                                                    for c in cells) + " |")
+    return text + "\n".join(lines) + "\n"
 
 
 # --- sweeps (paper Figures 6-7) ----------------------------------------------------------------------------
@@ -258,7 +291,7 @@ def sweep_draft_edit(planner: Planner, samples: Iterable[Sample], cfg: Config, m
     `edited_tokens`: the mean count of positions where the plan after K rounds differs from its draft."""
     if max_steps < 1:
         raise ValueError(f"eval.sweep_steps: expected >= 1, got {max_steps}")
-    _check_batch(cfg)
+    _check_eval_settings(cfg)
     runner = ScenePlanner(planner, int(cfg.eval.seed), bool(cfg.decode.greedy))
     sums, counts = {}, {}
     grid = [(s, k) for s in range(1, max_steps + 1) for k in range(max_steps + 1)]
@@ -285,7 +318,7 @@ def sweep_goals(planner: Planner, samples: Iterable[Sample], cfg: Config, radii:
     when greedy: greedy NMS keeps in confidence order). `goals_valid`: the mean count of NMS survivors."""
     if max_goals < 1 or not radii:
         raise ValueError(f"sweep_goals: expected max_goals >= 1 and radii, got {max_goals}, {list(radii)}")
-    _check_batch(cfg)
+    _check_eval_settings(cfg)
     runner = ScenePlanner(planner, int(cfg.eval.seed), bool(cfg.decode.greedy))
     sums, counts = {}, {}
     with CandidateScoring(cfg.pdms) as scoring:

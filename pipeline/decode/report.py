@@ -1,7 +1,8 @@
 """The evaluate stage's outputs under eval.out: metrics.json, table.md, the qualitative figures and the sweeps.
 
     outputs/evaluate/metrics.json           means x100 per method (human, constant_velocity, pdm_closed, draft,
-                                            autoedit, best_of_N) and counts
+                                            autoedit, best_of_N), counts, and each planner row's PDMS
+                                            difference to each baseline with its bootstrap interval
     outputs/evaluate/table.md               the same as a markdown table
     outputs/evaluate/figures/goals.png      goal hypotheses, opacity by PDMS (paper Fig. 2)
     outputs/evaluate/figures/autoedit.png   drafts semi-transparent, final plans solid (paper Figs. 4-5)
@@ -65,7 +66,7 @@ def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg
     ev, out = cfg.eval, Path(cfg.eval.out)
     sweeps = sweeps_to_run(ev)
     result = evaluate(planner, samples(int(ev.max_samples)), cfg, progress)
-    summary = result.summary()
+    summary = result.summary(int(ev.bootstrap_resamples), int(ev.seed))
     report = Report(summary, table(summary, ev.label, int(ev.best_of)))
     atomic_write_json(out / "metrics.json", summary)
     atomic_write_bytes(out / "table.md", report.table.encode())
