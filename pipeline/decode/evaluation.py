@@ -157,6 +157,7 @@ class _TopScenes:
 class Evaluation:
     best_of: int
     keys: list[str] = field(default_factory=list)
+    groups: list[str] = field(default_factory=list)  # per scene: its log and ego (one ego's frames look alike)
     rows: list[dict[str, dict[str, float]]] = field(default_factory=list)  # per scene: method -> metric -> value
     goals_valid: list[int] = field(default_factory=list)  # per scene: goals that survived NMS
     edited_tokens: list[int] = field(default_factory=list)  # per scene: goal-0 tokens AutoEdit changed
@@ -174,18 +175,17 @@ class Evaluation:
     def summary(self, resamples: int = 0, seed: int = 0) -> dict:
         """Means x100 per method and the sample count (pipeline.baselines.summarise), plus decoding counts.
         With resamples > 0, also "<planner row>_vs_<baseline>": the mean per-scene PDMS difference x100 and its
-        95% interval from a bootstrap over egos (each log's ego is one cluster; pipeline.bootstrap)."""
+        95% interval from a bootstrap over `groups` (pipeline.bootstrap)."""
         out = summarise(self.rows, self.methods)
         out["goals_valid_mean"] = float(np.mean(self.goals_valid))
         out["autoedit_changed_scenes"] = float(np.mean(np.asarray(self.edited_tokens) > 0))
         out["autoedit_tokens_mean"] = float(np.mean(self.edited_tokens))
         if resamples > 0:
-            clusters = [key.rsplit("|", 1)[0] for key in self.keys]  # source|log|ego, without the time
             for method in self.planner_methods:
                 for base in BASELINES:
                     diff = [r[method]["pdms"] - r[base]["pdms"] for r in self.rows]
                     out[difference_key(method, base)] = cluster_bootstrap_mean(
-                        diff, clusters, resamples, seed=seed).as_dict(100.0)
+                        diff, self.groups, resamples, seed=seed).as_dict(100.0)
         return out
 
 
@@ -219,7 +219,9 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
                 result.rows.append({**{name: _pick(scores, i, j) for j, name in enumerate(BASELINES)},
                                     "draft": _pick(scores, i, nb), "autoedit": _pick(scores, i, nb + g),
                                     f"best_of_{g}": _pick(scores, i, best)})
+                group = f"{sample.meta.get('log')}|{sample.meta.get('ego_id')}"
                 result.keys.append(sample.key)
+                result.groups.append(group)
                 result.goals_valid.append(int(valid[i].sum()))
                 result.edited_tokens.append(int(edited[i]))
 
@@ -228,7 +230,6 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
                                        pdms_draft, pdms_final)
 
                 v = valid[i]
-                group = f"{sample.meta.get('log')}|{sample.meta.get('ego_id')}"
                 goal_top.offer(group, float(np.ptp(pdms_final[v])) + 1e-3 * int(v.sum()), figure)
                 moved = float(np.abs(finals[i] - drafts[i])[v, :, :2].sum())
                 edit_top.offer(group, float(np.abs(pdms_final - pdms_draft)[v].sum()) + 1e-6 * moved, figure)
