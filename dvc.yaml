@@ -39,6 +39,7 @@ stages:
       - ${eval.checkpoint}
       - ${data.out}
       - pipeline/baselines.py
+      - pipeline/bootstrap.py
       - pipeline/decode
       - pipeline/model
       - pipeline/pdms

@@ -19,7 +19,7 @@ import torch
 from omegaconf import OmegaConf
 
 from pipeline.baselines import BASELINE_LABELS, BASELINES, METRICS, baseline_plans, markdown_table, summarise
-from pipeline.bootstrap import cluster_bootstrap_mean
+from pipeline.bootstrap import ClusterBootstrap
 from pipeline.config import Config, DecodeConfig, PDMSConfig
 from pipeline.decode.plan import Plans, plan_cached
 from pipeline.model.inputs import inputs_from_samples
@@ -181,11 +181,11 @@ class Evaluation:
         out["autoedit_changed_scenes"] = float(np.mean(np.asarray(self.edited_tokens) > 0))
         out["autoedit_tokens_mean"] = float(np.mean(self.edited_tokens))
         if resamples > 0:
+            bootstrap = ClusterBootstrap(self.groups, resamples, seed)
             for method in self.planner_methods:
                 for base in BASELINES:
                     diff = [r[method]["pdms"] - r[base]["pdms"] for r in self.rows]
-                    out[difference_key(method, base)] = cluster_bootstrap_mean(
-                        diff, self.groups, resamples, seed=seed).as_dict(100.0)
+                    out[difference_key(method, base)] = bootstrap.mean(diff).as_dict(100.0)
         return out
 
 
