@@ -56,6 +56,8 @@ stages:
     outs:
       - ${eval.out}/table.md:
           cache: false
+      - ${eval.out}/scenes.csv:
+          cache: false
     plots:
       - ${eval.out}/figures:
           cache: false

@@ -10,6 +10,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from pipeline.compare import read_scenes
 from pipeline.config import Config, DecodeConfig, EvalConfig, ModelConfig, TokenConfig
 from pipeline.decode.evaluation import (
     BASELINES, METRICS, _TopScenes, evaluate, sweep_draft_edit, sweep_goals, table,
@@ -126,6 +127,12 @@ def test_report_writes_metrics_table_figures_and_sweeps(tmp_path):
     for name in ("figures/goals.png", "figures/autoedit.png", *SWEEP_FILES["draft_edit"], *SWEEP_FILES["goals"]):
         assert (out / name).stat().st_size > 0 and (out / name) in report.files
     assert (out / "figures/goals.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    per_scene = read_scenes(out)  # scenes.csv: one row per scene whose means are metrics.json's
+    assert per_scene.keys == [s.key for s in samples] and per_scene.path in report.files
+    assert per_scene.methods == ["human", "constant_velocity", "pdm_closed", "draft", "autoedit", "best_of_3"]
+    for method in per_scene.methods:
+        for m in METRICS:
+            assert 100 * per_scene.columns[f"{method}.{m}"].mean() == pytest.approx(metrics[method][m])
     with open(out / "sweeps/draft_edit.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * 3 and float(rows[0]["samples"]) == 3

@@ -189,6 +189,16 @@ class Evaluation:
         return out
 
 
+    def scene_rows(self) -> list[dict]:
+        """One row per scene: its key and cluster, every method's sub-scores and PDMS as "<method>.<metric>"
+        (fractions, as the scorer gives them), the goals that survived NMS and the tokens AutoEdit changed."""
+        return [{"key": key, "group": group,
+                 **{f"{method}.{m}": per[m] for method, per in row.items() for m in METRICS},
+                 "goals_valid": goals, "autoedit_tokens": edited}
+                for key, group, row, goals, edited in zip(self.keys, self.groups, self.rows, self.goals_valid,
+                                                          self.edited_tokens)]
+
+
 def _pick(scores: dict[str, np.ndarray], i: int, j: int) -> dict[str, float]:
     return {m: float(scores[m][i, j]) for m in METRICS}
 

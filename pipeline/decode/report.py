@@ -4,6 +4,8 @@
                                             autoedit, best_of_N), counts, and each planner row's PDMS
                                             difference to each baseline with its bootstrap interval
     outputs/evaluate/table.md               the same as a markdown table
+    outputs/evaluate/scenes.csv             per test scene: key, cluster (log|ego), every method's sub-scores
+                                            and PDMS; what `python -m stages.compare` pairs two runs on
     outputs/evaluate/figures/goals.png      goal hypotheses, opacity by PDMS (paper Fig. 2)
     outputs/evaluate/figures/autoedit.png   drafts semi-transparent, final plans solid (paper Figs. 4-5)
     outputs/evaluate/sweeps/draft_edit.{csv,png}   PDMS vs S_draft and K (Fig. 6)
@@ -27,6 +29,7 @@ from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.model.planner import Planner
 from pipeline.scene import Sample
 
+SCENES = "scenes.csv"
 SWEEP_FILES = {"draft_edit": ("sweeps/draft_edit.csv", "sweeps/draft_edit.png"),
                "goals": ("sweeps/goals.csv", "sweeps/goals.png")}
 
@@ -70,7 +73,8 @@ def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg
     report = Report(summary, table(summary, ev.label, int(ev.best_of)))
     atomic_write_json(out / "metrics.json", summary)
     atomic_write_bytes(out / "table.md", report.table.encode())
-    report.files += [out / "metrics.json", out / "table.md"]
+    write_csv(out / SCENES, result.scene_rows())
+    report.files += [out / "metrics.json", out / "table.md", out / SCENES]
     figures = [("figures/goals.png", result.goal_figures, viz.goals_panel,
                 f"Goal hypotheses (final plans, opacity = PDMS); the {len(result.goal_figures)} test scenes "
                 "with the widest PDMS spread over goals"),
