@@ -188,7 +188,6 @@ class Evaluation:
                     out[difference_key(method, base)] = bootstrap.mean(diff).as_dict(100.0)
         return out
 
-
     def scene_rows(self) -> list[dict]:
         """One row per scene: its key and cluster, every method's sub-scores and PDMS as "<method>.<metric>"
         (fractions, as the scorer gives them), the goals that survived NMS and the tokens AutoEdit changed."""
