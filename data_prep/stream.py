@@ -49,10 +49,11 @@ class _SampleShuffle(wds.PipelineStage):
 
 
 def sample_pipeline(urls: list[str], *, expected_samples: dict[str, int] | None = None, shuffle: bool = True,
-                    shuffle_buffer: int = 512, seed: int = 0) -> wds.DataPipeline:
+                    shuffle_buffer: int = 512, seed: int = 0, decode: bool = True) -> wds.DataPipeline:
     """Samples from explicit shard URLs (anything webdataset opens, `pipe:` included). `expected_samples`
     (url -> count) turns on the per-shard truncation check. Without shuffling, samples come in shard order,
-    each node and worker reading its share."""
+    each node and worker reading its share. `decode=False` stops before decoding: the raw records, in the same
+    order, for `decode_record` to turn into Samples (a resumed run skips records without decoding them)."""
     if not urls:
         raise ValueError("no shard URLs to read")
     if shuffle and shuffle_buffer < 1:
@@ -64,18 +65,19 @@ def sample_pipeline(urls: list[str], *, expected_samples: dict[str, int] | None 
         wds.split_by_worker,
         functools.partial(_expand_shards, expected=expected_samples),
         _SampleShuffle(shuffle_buffer, seed) if shuffle else None,
-        wds.map(decode_record),
+        wds.map(decode_record) if decode else None,
     )
 
 
 def training_stream(location: str, split: str = "train", *, shuffle: bool = True, shuffle_buffer: int = 512,
-                    seed: int = 0) -> wds.DataPipeline:
+                    seed: int = 0, decode: bool = True) -> wds.DataPipeline:
     """Samples of one split of a prepared folder, as an IterableDataset for torch's DataLoader
     (`batch_size=None` with a collate step composed on, or a `collate_fn` that takes lists of Samples)."""
     urls, counts = shard_urls(location, split)
     if not urls:
         raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
-    return sample_pipeline(urls, expected_samples=counts, shuffle=shuffle, shuffle_buffer=shuffle_buffer, seed=seed)
+    return sample_pipeline(urls, expected_samples=counts, shuffle=shuffle, shuffle_buffer=shuffle_buffer, seed=seed,
+                           decode=decode)
 
 
 def stream_from_config(cfg: Config, split: str = "train", location: str | None = None) -> wds.DataPipeline:

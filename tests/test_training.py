@@ -206,6 +206,16 @@ def test_train_stream_resumes_at_any_step(data_dir, tmp_path, workers):
         assert _keys(loader(start), 9 - start) == full[start:]
 
 
+def test_resuming_skips_records_without_decoding_them(data_dir, tmp_path, monkeypatch):
+    import pipeline.training.batches as batches
+
+    decoded = []
+    monkeypatch.setattr(batches, "decode_record", lambda record: decoded.append(record) or shards.decode_record(record))
+    cfg = config(data_dir, tmp_path, "loss.use_field=false")
+    first = next(iter(TrainBatches(cfg, str(data_dir), start_step=5)))  # 20 records skipped
+    assert len(decoded) == 4 and first.keys == tuple(shards.decode_record(r).key for r in decoded)
+
+
 def test_too_few_shards_for_the_workers_is_a_config_error(data_dir, tmp_path):
     with pytest.raises(ConfigError, match="3 shard.*need at least 4"):
         train_sft(config(data_dir, tmp_path, "train.num_workers=4"), tracking=False)
