@@ -12,6 +12,7 @@ workers, `persistent_workers=True` keeps them, so each epoch gets a new order.
 from __future__ import annotations
 
 import functools
+import itertools
 import random
 from typing import Any, Iterator
 
@@ -19,6 +20,7 @@ import webdataset as wds
 
 from data_prep.shards import decode_record, iter_records, join_location, read_manifest, split_shards
 from pipeline.config import Config
+from pipeline.scene import Sample
 
 
 def shard_urls(location: str, split: str) -> tuple[list[str], dict[str, int]]:
@@ -78,6 +80,29 @@ def training_stream(location: str, split: str = "train", *, shuffle: bool = True
         raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
     return sample_pipeline(urls, expected_samples=counts, shuffle=shuffle, shuffle_buffer=shuffle_buffer, seed=seed,
                            decode=decode)
+
+
+def endless_samples(location: str, split: str = "train", *, shuffle_buffer: int = 512, seed: int = 0,
+                    skip: int = 0) -> Iterator[Sample]:
+    """One split shuffled, epoch after epoch (each pass over the pipeline is the next epoch's order), after
+    `skip` records: a resumed run's fast-forward, which reads the skipped records without decoding them."""
+    stream = training_stream(location, split, shuffle=True, shuffle_buffer=shuffle_buffer, seed=seed, decode=False)
+
+    def records() -> Iterator[dict[str, Any]]:
+        for epoch in itertools.count():
+            n = 0
+            for record in stream:
+                n += 1
+                yield record
+            if n == 0:
+                _, _, worker, workers = wds.utils.pytorch_worker_info()
+                raise RuntimeError(f"{location}: loader worker {worker} of {workers} got no {split} samples in "
+                                   f"epoch {epoch} (fewer {split} shards than ranks x workers?)")
+
+    todo = records()
+    for _ in itertools.islice(todo, skip):
+        pass
+    yield from map(decode_record, todo)
 
 
 def stream_from_config(cfg: Config, split: str = "train", location: str | None = None) -> wds.DataPipeline:

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.baselines import METRICS
+from pipeline.baselines import BASELINES, METRICS
 from pipeline.bootstrap import ClusterBootstrap, Interval
-from pipeline.decode.evaluation import BASELINES
-from pipeline.decode.report import SCENES
+
+SCENES = "scenes.csv"  # the per-scene file the evaluate stage writes into eval.out (pipeline.decode.report)
 
 
 @dataclass(frozen=True)

@@ -207,10 +207,10 @@ def test_train_stream_resumes_at_any_step(data_dir, tmp_path, workers):
 
 
 def test_resuming_skips_records_without_decoding_them(data_dir, tmp_path, monkeypatch):
-    import pipeline.training.batches as batches
+    import data_prep.stream as stream
 
     decoded = []
-    monkeypatch.setattr(batches, "decode_record", lambda record: decoded.append(record) or shards.decode_record(record))
+    monkeypatch.setattr(stream, "decode_record", lambda record: decoded.append(record) or shards.decode_record(record))
     cfg = config(data_dir, tmp_path, "loss.use_field=false")
     first = next(iter(TrainBatches(cfg, str(data_dir), start_step=5)))  # 20 records skipped
     assert len(decoded) == 4 and first.keys == tuple(shards.decode_record(r).key for r in decoded)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from pipeline import viz
+from pipeline.compare import SCENES
 from pipeline.config import Config
 from pipeline.decode.draft import DRAFT_POSITIONS
 from pipeline.decode.evaluation import SWEEPS, evaluate, sweep_draft_edit, sweep_goals, table
@@ -29,7 +30,6 @@ from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.model.planner import Planner
 from pipeline.scene import Sample
 
-SCENES = "scenes.csv"
 SWEEP_FILES = {"draft_edit": ("sweeps/draft_edit.csv", "sweeps/draft_edit.png"),
                "goals": ("sweeps/goals.csv", "sweeps/goals.png")}
 

@@ -47,7 +47,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from data_prep import shards
-from data_prep.stream import training_stream
+from data_prep.stream import endless_samples
 from pipeline.config import Config, flat_params, to_dict
 from pipeline.decode.evaluation import evaluate, resolve_device
 from pipeline.io import atomic_write_bytes, atomic_write_json
@@ -80,18 +80,7 @@ class RewardSource(Protocol):
 
 def train_scenes(location: str, seed: int, shuffle_buffer: int, skip: int = 0) -> Iterator[Sample]:
     """The train split as an endless shuffled stream (each pass a new epoch order), after `skip` samples."""
-    stream = training_stream(location, "train", shuffle=True, shuffle_buffer=shuffle_buffer, seed=seed)
-
-    def epochs() -> Iterator[Sample]:
-        for epoch in itertools.count():
-            n = 0
-            for sample in stream:
-                n += 1
-                yield sample
-            if n == 0:
-                raise ValueError(f"{location}: the train split yielded no samples (epoch {epoch})")
-
-    return itertools.islice(epochs(), skip, None)
+    return endless_samples(location, "train", shuffle_buffer=shuffle_buffer, seed=seed, skip=skip)
 
 
 def step_generator(seed: int, step: int, device: torch.device) -> torch.Generator:

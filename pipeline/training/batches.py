@@ -17,8 +17,7 @@ from typing import Iterator, Sequence
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from data_prep.shards import decode_record
-from data_prep.stream import training_stream
+from data_prep.stream import endless_samples, training_stream
 from pipeline.config import Config
 from pipeline.losses import SupervisedTargets, TargetBuilder
 from pipeline.model.inputs import PlannerInputs, inputs_from_samples
@@ -72,29 +71,13 @@ class TrainBatches(IterableDataset):
         self.batch_size, self.shuffle_buffer, self.seed = cfg.train.batch_size, cfg.train.shuffle_buffer, cfg.train.seed
         self.collate = BatchCollator(cfg)
 
-    def _records(self) -> Iterator[dict]:
-        """The raw (undecoded) records of the endless stream, epoch after epoch."""
-        stream = training_stream(self.location, "train", shuffle=True, shuffle_buffer=self.shuffle_buffer,
-                                 seed=self.seed, decode=False)
-        for epoch in itertools.count():
-            n = 0
-            for record in stream:  # each pass over the pipeline is the next epoch's order
-                n += 1
-                yield record
-            if n == 0:
-                worker, workers = _worker()
-                raise RuntimeError(f"{self.location}: loader worker {worker} of {workers} got no train samples in "
-                                   f"epoch {epoch} (fewer train shards than ranks x workers?)")
-
     def __iter__(self) -> Iterator[Batch | Skip]:
         worker, workers = _worker()
         done = max(0, -(-(self.start_step - worker) // workers))  # this worker's batches before start_step
         if worker < self.start_step % workers:
             yield Skip()
-        records = self._records()
-        for _ in itertools.islice(records, done * self.batch_size):  # skipped undecoded: resuming stays cheap
-            pass
-        samples = map(decode_record, records)
+        samples = endless_samples(self.location, "train", shuffle_buffer=self.shuffle_buffer, seed=self.seed,
+                                  skip=done * self.batch_size)
         while True:
             yield self.collate(list(itertools.islice(samples, self.batch_size)))
 
