@@ -40,8 +40,8 @@ class _SampleShuffle(wds.PipelineStage):
     """A shuffle buffer whose order depends only on (seed, epoch, rank, worker): reproducible runs, and
     different orders per worker and per epoch."""
 
-    def __init__(self, bufsize: int, seed: int):
-        self.bufsize, self.seed, self.epoch = bufsize, seed, -1
+    def __init__(self, bufsize: int, seed: int, first_epoch: int = 0):
+        self.bufsize, self.seed, self.epoch = bufsize, seed, first_epoch - 1
 
     def run(self, src: Iterator) -> Iterator:
         self.epoch += 1
@@ -50,23 +50,40 @@ class _SampleShuffle(wds.PipelineStage):
         return wds.shuffle(self.bufsize, initial=self.bufsize, rng=rng)(src)
 
 
+def _shard_stages(urls: list[str], shuffle: bool, seed: int, first_epoch: int) -> list:
+    """Shard list -> (shuffled by seed + epoch) -> this node's -> this worker's shards."""
+    return [
+        wds.SimpleShardList(urls),
+        wds.detshuffle(len(urls), initial=len(urls), seed=seed, epoch=first_epoch - 1) if shuffle else None,
+        wds.split_by_node,
+        wds.split_by_worker,
+    ]
+
+
+def epoch_shards(urls: list[str], *, seed: int = 0, epoch: int = 0) -> list[str]:
+    """The shards this node and loader worker reads in one epoch of the shuffled `sample_pipeline`, in order:
+    the whole shard schedule, from the shard list alone (nothing is opened)."""
+    return [item["url"] for item in wds.DataPipeline(*_shard_stages(urls, True, seed, epoch))]
+
+
 def sample_pipeline(urls: list[str], *, expected_samples: dict[str, int] | None = None, shuffle: bool = True,
-                    shuffle_buffer: int = 512, seed: int = 0, decode: bool = True) -> wds.DataPipeline:
+                    shuffle_buffer: int = 512, seed: int = 0, decode: bool = True,
+                    first_epoch: int = 0) -> wds.DataPipeline:
     """Samples from explicit shard URLs (anything webdataset opens, `pipe:` included). `expected_samples`
     (url -> count) turns on the per-shard truncation check. Without shuffling, samples come in shard order,
-    each node and worker reading its share. `decode=False` stops before decoding: the raw records, in the same
-    order, for `decode_record` to turn into Samples (a resumed run skips records without decoding them)."""
+    each node and worker reading its share; shuffled, each pass over the pipeline is the next epoch's order,
+    the first pass being epoch `first_epoch`'s. `decode=False` stops before decoding: the raw records, in the
+    same order, for `decode_record` to turn into Samples (a resumed run skips records without decoding them)."""
     if not urls:
         raise ValueError("no shard URLs to read")
     if shuffle and shuffle_buffer < 1:
         raise ValueError(f"shuffle_buffer: expected a positive size, got {shuffle_buffer}")
+    if first_epoch < 0:
+        raise ValueError(f"first_epoch: expected a count >= 0, got {first_epoch}")
     return wds.DataPipeline(
-        wds.SimpleShardList(urls),
-        wds.detshuffle(len(urls), initial=len(urls), seed=seed) if shuffle else None,
-        wds.split_by_node,
-        wds.split_by_worker,
+        *_shard_stages(urls, shuffle, seed, first_epoch),
         functools.partial(_expand_shards, expected=expected_samples),
-        _SampleShuffle(shuffle_buffer, seed) if shuffle else None,
+        _SampleShuffle(shuffle_buffer, seed, first_epoch) if shuffle else None,
         wds.map(decode_record) if decode else None,
     )
 
@@ -85,11 +102,21 @@ def training_stream(location: str, split: str = "train", *, shuffle: bool = True
 def endless_samples(location: str, split: str = "train", *, shuffle_buffer: int = 512, seed: int = 0,
                     skip: int = 0) -> Iterator[Sample]:
     """One split shuffled, epoch after epoch (each pass over the pipeline is the next epoch's order), after
-    `skip` records: a resumed run's fast-forward, which reads the skipped records without decoding them."""
-    stream = training_stream(location, split, shuffle=True, shuffle_buffer=shuffle_buffer, seed=seed, decode=False)
+    `skip` records: a resumed run's fast-forward. Whole epochs are skipped by the manifest's counts without
+    opening a shard (an epoch's shards and their counts fix its length); the rest of the skip is read without
+    decoding."""
+    urls, counts = shard_urls(location, split)
+    if not urls:
+        raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
+    first_epoch = 0
+    while (length := sum(counts[u] for u in epoch_shards(urls, seed=seed, epoch=first_epoch))) and skip >= length:
+        skip -= length
+        first_epoch += 1
+    stream = sample_pipeline(urls, expected_samples=counts, shuffle_buffer=shuffle_buffer, seed=seed, decode=False,
+                             first_epoch=first_epoch)
 
     def records() -> Iterator[dict[str, Any]]:
-        for epoch in itertools.count():
+        for epoch in itertools.count(first_epoch):
             n = 0
             for record in stream:
                 n += 1

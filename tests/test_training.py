@@ -196,14 +196,14 @@ def test_train_stream_resumes_at_any_step(data_dir, tmp_path, workers):
         return DropSkips(torch.utils.data.DataLoader(TrainBatches(cfg, str(data_dir), start), batch_size=None,
                                                      num_workers=workers, collate_fn=unbatched))
 
-    full = _keys(loader(0), 9)
+    full = _keys(loader(0), 12)
     seen = [k for b in full for k in b]
     assert all(len(b) == 4 for b in full) and len(set(seen)) == TRAIN
     if workers == 0:  # every epoch (12 samples = 3 batches) holds each train sample once, in a new order
         epochs = [seen[i:i + TRAIN] for i in range(0, 3 * TRAIN, TRAIN)]
         assert sorted(epochs[0]) == sorted(epochs[1]) == sorted(epochs[2]) and epochs[0] != epochs[1]
-    for start in (1, 3, 5):
-        assert _keys(loader(start), 9 - start) == full[start:]
+    for start in (1, 3, 5, 7, 9):  # within the first epoch, at an epoch's start, several epochs on
+        assert _keys(loader(start), 12 - start) == full[start:]
 
 
 def test_resuming_skips_records_without_decoding_them(data_dir, tmp_path, monkeypatch):
@@ -214,6 +214,18 @@ def test_resuming_skips_records_without_decoding_them(data_dir, tmp_path, monkey
     cfg = config(data_dir, tmp_path, "loss.use_field=false")
     first = next(iter(TrainBatches(cfg, str(data_dir), start_step=5)))  # 20 records skipped
     assert len(decoded) == 4 and first.keys == tuple(shards.decode_record(r).key for r in decoded)
+
+
+def test_resuming_skips_whole_epochs_without_opening_their_shards(data_dir, tmp_path, monkeypatch):
+    import data_prep.stream as stream
+
+    opened = []
+    monkeypatch.setattr(stream, "iter_records", lambda url, n: opened.append(url) or shards.iter_records(url, n))
+    cfg = config(data_dir, tmp_path, "loss.use_field=false")
+    uninterrupted = _keys(TrainBatches(cfg, str(data_dir)), 8)  # 32 records: epochs 0 and 1, then 8 of epoch 2
+    opened.clear()
+    assert next(iter(TrainBatches(cfg, str(data_dir), start_step=7))).keys == uninterrupted[7]
+    assert sorted(opened) == sorted(set(opened)) and len(opened) <= TRAIN // PER_SHARD  # epoch 2's shards only
 
 
 def test_too_few_shards_for_the_workers_is_a_config_error(data_dir, tmp_path):
