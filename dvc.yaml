@@ -73,6 +73,26 @@ stages:
           y: pdms
       - ${eval.out}/sweeps/goals.png:
           cache: false
+  export:
+    cmd: python -m stages.export
+    deps:
+      - ${export.checkpoint}
+      - ${data.out}
+      - pipeline/decode
+      - pipeline/deploy
+      - pipeline/model
+      - pipeline/tokens.py
+      - pipeline/training/checkpoint.py
+      - stages/export.py
+    params:
+      - export
+      - decode
+    outs:
+      - ${export.out}/prompt.onnx
+      - ${export.out}/actions.onnx
+    metrics:
+      - ${export.out}/parity.json:
+          cache: false
   rl:
     cmd: python -m stages.rl
     deps:

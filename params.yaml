@@ -176,6 +176,11 @@ rl:
   ray_address: ''
   checkpoint: outputs/sft/last.ckpt
   out: outputs/rl
+export:
+  checkpoint: outputs/sft/last.ckpt
+  out: outputs/export
+  check_scenes: 8
+  n_goals: 6
 tracking:
   tracking_uri: ''
   experiment: reflectdrive2

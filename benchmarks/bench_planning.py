@@ -7,7 +7,8 @@ top-k + NMS -> S_draft drafting steps -> K AutoEdit rounds -> poses. Greedy, dec
 warm-up, and the median of each part: the prompt encoding, the goal pass with NMS, one action step over the
 frame's N_g rows.
 
-Measured with 1 torch thread and with torch's default thread count. Run:
+Measured with 1 thread and with torch's default thread count, for the torch planner and for its ONNX
+export under onnxruntime (pipeline.deploy; onnxruntime's intra-op threads set to the same count). Run:
 .venv/bin/python benchmarks/bench_planning.py [--frames N] [key=value ...]  -> prints, writes
 outputs/benchmarks/planning.json
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,21 +30,13 @@ from pipeline.decode.evaluation import decode_config
 from pipeline.decode.goals import propose_goals
 from pipeline.decode.plan import plan_cached
 from pipeline.decode.policy import Sampling
+from pipeline.deploy import OnnxPlanner, export_onnx
+from pipeline.deploy.graphs import example_inputs
 from pipeline.io import atomic_write_json
-from pipeline.model.inputs import EGO_FEATURES, PlannerInputs
 from pipeline.model.planner import build_planner
 from pipeline.tokens import ACTION_TOKENS
 
 OUT = Path(__file__).resolve().parent.parent / "outputs" / "benchmarks" / "planning.json"
-
-
-def frame_inputs(spec, seed: int = 0) -> PlannerInputs:
-    g = torch.Generator().manual_seed(seed)
-    return PlannerInputs(
-        cameras=torch.randint(0, 256, (1, 2, 3, spec.image_height, spec.image_width, 3), generator=g,
-                              dtype=torch.uint8),
-        instruction=torch.randint(2, 20, (1, spec.instruction_tokens), generator=g),
-        ego=torch.randn(1, 4, EGO_FEATURES, generator=g))
 
 
 def timed_ms(fn, frames: int, warmup: int) -> np.ndarray:
@@ -96,16 +90,23 @@ def main() -> None:
     cfg = load_config(args.overrides)
     torch.manual_seed(0)
     planner = build_planner(cfg).eval()
-    inputs = frame_inputs(planner.spec)
+    inputs = example_inputs(planner, 1)
     default_threads = torch.get_num_threads()
     results = {}
-    for threads in sorted({1, default_threads}):
-        torch.set_num_threads(threads)
-        results[f"threads_{threads}"] = r = measure(planner, inputs, cfg, args.frames, args.warmup)
-        for key, m in r.items():
-            print(f"{threads} thread(s), {key}: {m['frame_ms_median']:.1f} ms/frame (p90 {m['frame_ms_p90']:.1f}); "
-                  f"prompt {m['prompt_ms_median']:.1f}, goal pass + NMS {m['goals_ms_median']:.1f}, one action "
-                  f"step {m['action_step_ms_median']:.1f} ms x {m['action_steps']}")
+    with tempfile.TemporaryDirectory() as graphs:
+        export_onnx(planner, graphs)
+        for threads in sorted({1, default_threads}):
+            torch.set_num_threads(threads)
+            runtimes = {"torch": planner, "onnxruntime": OnnxPlanner.load(graphs, planner.spec, planner.tokenizer,
+                                                                           threads=threads)}
+            for backend, runtime in runtimes.items():
+                name = f"threads_{threads}" if backend == "torch" else f"onnxruntime_threads_{threads}"
+                results[name] = r = measure(runtime, inputs, cfg, args.frames, args.warmup)
+                for key, m in r.items():
+                    print(f"{backend}, {threads} thread(s), {key}: {m['frame_ms_median']:.1f} ms/frame (p90 "
+                          f"{m['frame_ms_p90']:.1f}); prompt {m['prompt_ms_median']:.1f}, goal pass + NMS "
+                          f"{m['goals_ms_median']:.1f}, one action step {m['action_step_ms_median']:.1f} ms x "
+                          f"{m['action_steps']}")
     report = {
         "model": cfg.model.size,
         "parameters": sum(p.numel() for p in planner.parameters()),

@@ -235,6 +235,14 @@ class RLConfig:
 
 
 @dataclass
+class ExportConfig:
+    checkpoint: str = "outputs/sft/last.ckpt"
+    out: str = "outputs/export"  # prompt.onnx, actions.onnx and parity.json
+    check_scenes: int = 8  # first test scenes the exported graphs are checked on against the checkpoint
+    n_goals: int = 6  # goals per scene in the parity check's plans (every goal's draft and AutoEdit compared)
+
+
+@dataclass
 class TrackingConfig:
     tracking_uri: str = ""  # empty: MLFLOW_TRACKING_URI or sqlite:///mlruns.db in the repo
     experiment: str = "reflectdrive2"
@@ -252,6 +260,7 @@ class Config:
     decode: DecodeConfig = field(default_factory=DecodeConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     rl: RLConfig = field(default_factory=RLConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
 

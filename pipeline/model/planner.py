@@ -22,7 +22,28 @@ from pipeline.scene import HISTORY_STEPS
 from pipeline.tokens import ACTION_TOKENS, TrajectoryTokenizer
 
 
-class Planner(nn.Module):
+class GoalPasses:
+    """The goal posterior from a pass over a fully masked action block, for any planner with the cached path
+    (`tokenizer`, `action_logits`): the torch Planner and pipeline.deploy's onnxruntime planner."""
+
+    tokenizer: TrajectoryTokenizer
+
+    def action_logits(self, cache: PromptCache, action_tokens: torch.Tensor,
+                      rows: torch.Tensor | None = None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def goal_log_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """(B', n_x, n_y) log p(x8, y8) from a pass over a fully masked action block."""
+        n = cache.batch_size if rows is None else rows.shape[0]
+        masked = torch.full((n, ACTION_TOKENS), self.tokenizer.mask_id, dtype=torch.long,
+                            device=cache.prompt_valid.device)
+        return self.tokenizer.goal_log_posterior(self.action_logits(cache, masked, rows))
+
+    def goal_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
+        return self.goal_log_posterior(cache, rows).exp()
+
+
+class Planner(GoalPasses, nn.Module):
     def __init__(self, spec: ModelSpec, tokenizer: TrajectoryTokenizer):
         super().__init__()
         self.spec, self.tokenizer = spec, tokenizer
@@ -105,16 +126,6 @@ class Planner(nn.Module):
             k, v = cache.layer(i, rows)
             x = block.action_step(x, k, v, valid)
         return self._logits(x)
-
-    def goal_log_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """(B', n_x, n_y) log p(x8, y8) from a pass over a fully masked action block."""
-        n = cache.batch_size if rows is None else rows.shape[0]
-        masked = torch.full((n, ACTION_TOKENS), self.tokenizer.mask_id, dtype=torch.long,
-                            device=cache.prompt_valid.device)
-        return self.tokenizer.goal_log_posterior(self.action_logits(cache, masked, rows))
-
-    def goal_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
-        return self.goal_log_posterior(cache, rows).exp()
 
     # --- joint path (reference) ---------------------------------------------------------------------------
     def hidden_states(self, inputs: PlannerInputs, action_tokens: torch.Tensor) -> torch.Tensor:

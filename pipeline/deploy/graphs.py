@@ -1,0 +1,108 @@
+"""The planner's cached path as two exportable modules, and their export to ONNX (torch.onnx, dynamo exporter).
+
+Both graphs take a dynamic batch: scenes for `prompt`, action rows for `actions` (rows may repeat a scene, as
+plan() fans each scene out to N_g goals x I drafts). Each layer's K/V travel stacked, (layers, B, heads, P,
+d_head), so the graph signature does not depend on the depth.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from pipeline.model.inputs import EGO_FEATURES, ROUTE_FEATURES, PlannerInputs
+from pipeline.model.kv import PromptCache
+from pipeline.model.planner import Planner
+from pipeline.model.spec import N_CAMERAS, N_FRAMES
+from pipeline.scene import HISTORY_STEPS
+from pipeline.tokens import ACTION_TOKENS
+
+PROMPT_FILE, ACTIONS_FILE = "prompt.onnx", "actions.onnx"
+PROMPT_OUTPUTS = ("keys", "values", "prompt_valid")
+ACTION_INPUTS = (*PROMPT_OUTPUTS, "action_tokens", "rows")
+
+
+def prompt_input_names(route_points: int) -> tuple[str, ...]:
+    return ("cameras", "instruction", "ego") + (("route", "route_valid") if route_points else ())
+
+
+class PromptGraph(nn.Module):
+    """(cameras, instruction, ego[, route, route_valid]) -> stacked prompt keys, values and prompt validity."""
+
+    def __init__(self, planner: Planner):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, cameras: torch.Tensor, instruction: torch.Tensor, ego: torch.Tensor,
+                route: torch.Tensor | None = None, route_valid: torch.Tensor | None = None):
+        cache = self.planner.encode_prompt(PlannerInputs(cameras, instruction, ego, route, route_valid))
+        return torch.stack(cache.keys), torch.stack(cache.values), cache.prompt_valid
+
+
+class ActionGraph(nn.Module):
+    """(stacked prompt K/V, prompt validity, action tokens (R, 16), rows (R,)) -> logits (R, 16, V)."""
+
+    def __init__(self, planner: Planner):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, keys: torch.Tensor, values: torch.Tensor, prompt_valid: torch.Tensor,
+                action_tokens: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        cache = PromptCache(tuple(keys.unbind(0)), tuple(values.unbind(0)), prompt_valid)
+        return self.planner.action_logits(cache, action_tokens, rows)
+
+
+@dataclass(frozen=True)
+class ExportedGraphs:
+    prompt: Path
+    actions: Path
+
+
+def example_inputs(planner: Planner, scenes: int = 2) -> PlannerInputs:
+    """Inputs of the right shapes and dtypes to trace with (the graphs do not depend on their values)."""
+    spec, g = planner.spec, torch.Generator().manual_seed(0)
+    route = route_valid = None
+    if spec.route_points:
+        route = torch.randn(scenes, spec.route_points, ROUTE_FEATURES, generator=g)
+        route_valid = torch.ones(scenes, spec.route_points, dtype=torch.bool)
+    return PlannerInputs(
+        cameras=torch.randint(0, 256, (scenes, N_FRAMES, N_CAMERAS, spec.image_height, spec.image_width, 3), generator=g,
+                              dtype=torch.uint8),
+        instruction=torch.randint(2, 20, (scenes, spec.instruction_tokens), generator=g),
+        ego=torch.randn(scenes, HISTORY_STEPS, EGO_FEATURES, generator=g), route=route, route_valid=route_valid)
+
+
+def _export(module: nn.Module, args: tuple, names: tuple[str, ...], outputs: tuple[str, ...], dynamic: tuple,
+            path: Path) -> None:
+    """Export to a temporary file beside `path`, then rename: an interrupted export leaves no half-written graph."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.onnx.export(module, args, str(tmp), input_names=list(names), output_names=list(outputs), dynamo=True,
+                      dynamic_shapes=dynamic, external_data=False, verbose=False)
+    os.replace(tmp, path)
+
+
+@torch.no_grad()
+def export_onnx(planner: Planner, out: str | Path) -> ExportedGraphs:
+    """Write out/prompt.onnx and out/actions.onnx for this planner (moved to the CPU in eval mode for tracing)."""
+    if planner.training:
+        raise ValueError("export_onnx: expected planner.eval() (dropout would be traced into the graphs)")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    planner = planner.cpu()
+    inputs = example_inputs(planner)
+    names = prompt_input_names(planner.spec.route_points)
+    prompt_args = tuple(getattr(inputs, n) for n in names)
+    scenes, rows_dim = torch.export.Dim("scenes", min=1), torch.export.Dim("action_rows", min=1)
+    files = ExportedGraphs(out / PROMPT_FILE, out / ACTIONS_FILE)
+    _export(PromptGraph(planner), prompt_args, names, PROMPT_OUTPUTS, tuple({0: scenes} for _ in names),
+            files.prompt)
+    keys, values, valid = PromptGraph(planner)(*prompt_args)
+    rows = torch.arange(inputs.batch_size).repeat_interleave(3)
+    tokens = torch.full((len(rows), ACTION_TOKENS), planner.tokenizer.mask_id)
+    _export(ActionGraph(planner), (keys, values, valid, tokens, rows), ACTION_INPUTS, ("logits",),
+            ({1: scenes}, {1: scenes}, {0: scenes}, {0: rows_dim}, {0: rows_dim}), files.actions)
+    return files

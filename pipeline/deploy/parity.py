@@ -1,0 +1,49 @@
+"""How closely the exported graphs reproduce the torch planner: logits of the goal pass and of a random token
+block, and the plans of the whole decision - draft - reflect loop, on the same inputs."""
+
+from __future__ import annotations
+
+import torch
+
+from pipeline.config import DecodeConfig
+from pipeline.decode.plan import plan
+from pipeline.model.inputs import PlannerInputs
+from pipeline.model.planner import GoalPasses, Planner
+from pipeline.tokens import ACTION_TOKENS
+
+
+def _logit_gap(a: torch.Tensor, b: torch.Tensor) -> tuple[float, bool]:
+    """Largest |a - b| over the finite logits, and whether both have -inf at the same places."""
+    finite = torch.isfinite(a)
+    same_support = bool(torch.equal(finite, torch.isfinite(b)))
+    gap = float((a[finite] - b[finite]).abs().max()) if finite.any() else 0.0
+    return gap, same_support
+
+
+@torch.no_grad()
+def parity_report(planner: Planner, runtime: GoalPasses, inputs: PlannerInputs, decode: DecodeConfig,
+                  seed: int = 0) -> dict:
+    """Greedy plans of both (decode.greedy is forced on) and their logits; positions are in metres."""
+    planner = planner.cpu().eval()
+    inputs = inputs.to("cpu")
+    ref_cache, cache = planner.encode_prompt(inputs), runtime.encode_prompt(inputs)
+    tokens = torch.randint(0, planner.tokenizer.mask_id + 1, (inputs.batch_size, ACTION_TOKENS),
+                           generator=torch.Generator().manual_seed(seed))
+    goal_gap, goal_support = _logit_gap(planner.goal_log_posterior(ref_cache), runtime.goal_log_posterior(cache))
+    step_gap, step_support = _logit_gap(planner.action_logits(ref_cache, tokens), runtime.action_logits(cache, tokens))
+    greedy = DecodeConfig(**{**{k: getattr(decode, k) for k in DecodeConfig.__dataclass_fields__}, "greedy": True})
+    ref, got = plan(planner, inputs, greedy), plan(runtime, inputs, greedy)
+    poses_gap = (planner.tokenizer.to_poses(ref.final_tokens) - planner.tokenizer.to_poses(got.final_tokens))
+    return {
+        "scenes": inputs.batch_size,
+        "n_goals": int(greedy.n_goals),
+        "prompt_kv_max_abs_diff": max(float((a - b).abs().max()) for a, b in zip(ref_cache.keys + ref_cache.values,
+                                                                                  cache.keys + cache.values)),
+        "goal_log_posterior_max_abs_diff": goal_gap,
+        "action_logits_max_abs_diff": step_gap,
+        "same_vocabulary_support": goal_support and step_support,
+        "goals_equal": float((ref.goals.tokens == got.goals.tokens).all(-1).float().mean()),
+        "drafted_tokens_equal": float((ref.drafted_tokens == got.drafted_tokens).float().mean()),
+        "final_tokens_equal": float((ref.final_tokens == got.final_tokens).float().mean()),
+        "final_waypoint_max_diff_m": float(poses_gap[..., :2].norm(dim=-1).max()),
+    }

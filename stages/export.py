@@ -1,0 +1,67 @@
+"""Stage `export`: the trained planner as ONNX graphs, checked against the checkpoint on test scenes.
+
+    python -m stages.export [key=value ...]      e.g. export.checkpoint=outputs/rl/last.ckpt export.out=outputs/export_rl
+
+Writes prompt.onnx and actions.onnx (pipeline.deploy) and parity.json under export.out: the largest logit and
+K/V differences and the fraction of identical goals, drafts and final plans (greedy, export.n_goals goals) on
+the first export.check_scenes test scenes of data.out; logs the figures and the graphs to MLflow.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+import time
+from pathlib import Path
+
+from data_prep import shards
+from pipeline.config import Config
+from stages.common import exit_on, parse_args
+
+PARITY_FILE = "parity.json"
+
+
+def _log_run(cfg: Config, report: dict, files: list[Path]) -> None:
+    import mlflow
+
+    from pipeline.tracking import start_run
+
+    with start_run(cfg, "export", tags={"checkpoint": cfg.export.checkpoint}):
+        mlflow.log_metrics({k: float(v) for k, v in report.items() if isinstance(v, (int, float))})
+        for path in files:
+            mlflow.log_artifact(str(path), artifact_path="onnx")
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse_args(argv)
+    with exit_on((ValueError, FileNotFoundError), 2):
+        if cfg.export.check_scenes < 1 or cfg.export.n_goals < 1:
+            raise ValueError(f"export.check_scenes and export.n_goals: expected >= 1, got "
+                             f"{cfg.export.check_scenes} and {cfg.export.n_goals}")
+        samples = list(itertools.islice(shards.read_samples(cfg.data.out, "test"), cfg.export.check_scenes))
+        if not samples:
+            raise ValueError(f"{cfg.data.out}: the test split has no samples to check the export on")
+    from pipeline.decode.evaluation import decode_config
+    from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
+    from pipeline.io import atomic_write_json
+    from pipeline.model.inputs import inputs_from_samples
+    from pipeline.training.checkpoint import load_planner
+
+    with exit_on((ValueError, FileNotFoundError), 2):
+        planner, _ = load_planner(cfg.export.checkpoint, map_location="cpu")
+    start = time.perf_counter()
+    files = export_onnx(planner, cfg.export.out)
+    runtime = OnnxPlanner.load(cfg.export.out, planner.spec, planner.tokenizer)
+    inputs = inputs_from_samples(samples, planner.spec)
+    report = parity_report(planner, runtime, inputs, decode_config(cfg.decode, n_goals=int(cfg.export.n_goals)))
+    report.update(checkpoint=cfg.export.checkpoint, seconds=time.perf_counter() - start,
+                  bytes={p.name: p.stat().st_size for p in (files.prompt, files.actions)})
+    atomic_write_json(Path(cfg.export.out) / PARITY_FILE, report)
+    for key, value in report.items():
+        print(f"{key}: {value}")
+    print(f"-> {cfg.export.out}", file=sys.stderr)
+    _log_run(cfg, report, [files.prompt, files.actions, Path(cfg.export.out) / PARITY_FILE])
+
+
+if __name__ == "__main__":
+    main()
