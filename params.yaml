@@ -106,6 +106,7 @@ train:
   num_workers: 1
   torch_threads: 1
   shuffle_buffer: 512
+  mirror_prob: 0.0
   seed: 0
   out: outputs/sft
   resume: ''

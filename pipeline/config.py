@@ -152,6 +152,7 @@ class TrainConfig:
     # where the loader workers take the other cores (on 2 busy cores, 2 threads made tiny's steps 4x slower).
     torch_threads: int = 1
     shuffle_buffer: int = 512
+    mirror_prob: float = 0.0  # each train sample reflected left-right with this probability (pipeline.training.mirror)
     seed: int = 0  # data order and every random draw are functions of (seed, step, rank): resumes are exact
     out: str = "outputs/sft"
     resume: str = ""  # checkpoint path, or "last" to continue out/last.ckpt

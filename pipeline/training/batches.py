@@ -17,12 +17,14 @@ from typing import Iterator, Sequence
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from data_prep.shards import MANIFEST, join_location, read_manifest
 from data_prep.stream import endless_samples, training_stream
-from pipeline.config import Config
+from pipeline.config import Config, ConfigError
 from pipeline.losses import SupervisedTargets, TargetBuilder
 from pipeline.model.inputs import PlannerInputs, inputs_from_samples
 from pipeline.model.spec import resolve_spec
 from pipeline.scene import Sample
+from pipeline.training.mirror import mirror_some, symmetric_rig
 from pipeline.tokens import TrajectoryTokenizer
 
 
@@ -70,6 +72,9 @@ class TrainBatches(IterableDataset):
         self.location, self.start_step = location, start_step
         self.batch_size, self.shuffle_buffer, self.seed = cfg.train.batch_size, cfg.train.shuffle_buffer, cfg.train.seed
         self.collate = BatchCollator(cfg)
+        self.mirror_prob = cfg.train.mirror_prob
+        if self.mirror_prob:
+            check_mirrorable(location)
 
     def __iter__(self) -> Iterator[Batch | Skip]:
         worker, workers = _worker()
@@ -78,8 +83,20 @@ class TrainBatches(IterableDataset):
             yield Skip()
         samples = endless_samples(self.location, "train", shuffle_buffer=self.shuffle_buffer, seed=self.seed,
                                   skip=done * self.batch_size)
-        while True:
-            yield self.collate(list(itertools.islice(samples, self.batch_size)))
+        for k in itertools.count(done):  # this worker's k-th batch is the run's step k * workers + worker
+            batch = list(itertools.islice(samples, self.batch_size))
+            yield self.collate(mirror_some(batch, self.mirror_prob, self.seed, k * workers + worker))
+
+
+def check_mirrorable(location: str) -> None:
+    """Mirroring a sample's cameras is only its mirrored world's render with a left-right symmetric rig."""
+    data = read_manifest(location).get("config", {}).get("data")
+    render = data.get("render", {}) if isinstance(data, dict) else {}
+    yaws = render.get("camera_yaws_deg")
+    if render.get("enabled", True) and (yaws is None or not symmetric_rig(yaws)):
+        raise ConfigError(f"train.mirror_prob: {join_location(location, MANIFEST)} config.data.render."
+                          f"camera_yaws_deg: expected yaws symmetric about the ego's axis (e.g. [55, 0, -55]) to "
+                          f"mirror the cameras, got {yaws}")
 
 
 class SplitBatches(IterableDataset):

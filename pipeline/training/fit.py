@@ -31,7 +31,7 @@ LOSS_CURVE = "loss_curve.csv"
 LAST = "last.ckpt"
 # Settings that, when changed, make a resumed run a different run (data order, objective, optimisation).
 _SAME_RUN = ("data", "tokens", "model", "loss", "train.batch_size", "train.lr", "train.weight_decay",
-             "train.warmup_steps", "train.min_lr_ratio", "train.max_steps", "train.seed", "train.shuffle_buffer",
+             "train.warmup_steps", "train.min_lr_ratio", "train.max_steps", "train.seed", "train.shuffle_buffer", "train.mirror_prob",
              "train.num_workers", "train.gradient_clip_val", "train.precision")
 
 
@@ -54,6 +54,8 @@ def check_train_config(t: TrainConfig) -> None:
             raise ConfigError(f"train.{name}: expected >= 0, got {getattr(t, name)}")
     if not 0.0 <= t.min_lr_ratio <= 1.0:
         raise ConfigError(f"train.min_lr_ratio: expected a fraction in [0, 1], got {t.min_lr_ratio}")
+    if not 0.0 <= t.mirror_prob <= 1.0:
+        raise ConfigError(f"train.mirror_prob: expected a probability in [0, 1], got {t.mirror_prob}")
 
 
 def resume_path(cfg: Config) -> Path | None:
