@@ -10,15 +10,14 @@ from dataclasses import replace
 
 import pytest
 import torch
-from omegaconf import OmegaConf
 
-from pipeline.config import Config, DecodeConfig
+from pipeline.config import DecodeConfig
 from pipeline.decode.plan import plan
 from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
 from pipeline.deploy.graphs import example_inputs
 from pipeline.model.planner import Planner
 from pipeline.tokens import ACTION_TOKENS
-from test_evaluate import SMALL_MODEL, TOKENS, scenes, small_planner  # noqa: F401 (tests/ is on sys.path)
+from test_evaluate import small_planner, stage_inputs  # tests/ is on sys.path
 
 DECODE = DecodeConfig(n_goals=3, top_k=64, nms_radius_m=1.2, s_draft=3, k_edit=2, edit_threshold=0.9)
 
@@ -108,20 +107,9 @@ def test_loading_checks_the_folder_and_the_models_route_setting(exported, tmp_pa
 
 
 def test_stage_exports_a_checkpoint_checks_it_on_test_scenes_and_logs_to_mlflow(tmp_path, capsys):
-    from data_prep.shards import DatasetWriter, encode_sample
-    from pipeline.config import to_dict
     from stages.export import main
 
-    data = tmp_path / "shards"
-    with DatasetWriter(data, samples_per_shard=2) as writer:
-        for i, s in enumerate(scenes(4)):
-            writer.write(encode_sample(replace(s, meta={**s.meta, "split": "test" if i else "train"})))
-        writer.finish({}, {})
-    cfg = OmegaConf.structured(Config)
-    cfg.model, cfg.tokens = SMALL_MODEL, TOKENS
-    checkpoint = tmp_path / "sft.ckpt"
-    torch.save({"hyper_parameters": {"config": to_dict(cfg)},
-                "state_dict": {f"model.{k}": v for k, v in small_planner().state_dict().items()}}, checkpoint)
+    data, checkpoint = stage_inputs(tmp_path, 4)
     out, uri = tmp_path / "export", f"sqlite:///{tmp_path / 'mlruns.db'}"
     args = [f"data.out={data}", f"export.checkpoint={checkpoint}", f"export.out={out}", f"tracking.tracking_uri={uri}"]
     main([*args, "export.check_scenes=8", "export.n_goals=2"])

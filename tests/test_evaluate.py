@@ -173,21 +173,29 @@ def test_bev_geometry_hand_cases():
     assert lo_x <= -10 and hi_x >= 60 and lo_y <= -28 and hi_y >= 13
 
 
-def test_stage_evaluates_a_checkpoint_on_test_shards_and_logs_to_mlflow(tmp_path):
+def stage_inputs(tmp_path, n_scenes: int):
+    """A shard folder of `n_scenes` scenes (the first in train, the rest in test) and a checkpoint of
+    small_planner(), in the layout pipeline.training.checkpoint.load_planner reads: what a stage CLI test needs."""
     from data_prep.shards import DatasetWriter, encode_sample
     from pipeline.config import to_dict
-    from stages.evaluate import main
 
     data = tmp_path / "shards"
     with DatasetWriter(data, samples_per_shard=2) as writer:
-        for i, s in enumerate(scenes(3)):
+        for i, s in enumerate(scenes(n_scenes)):
             writer.write(encode_sample(replace(s, meta={**s.meta, "split": "test" if i else "train"})))
         writer.finish({}, {})
     cfg = OmegaConf.structured(Config)
     cfg.model, cfg.tokens = SMALL_MODEL, TOKENS
-    checkpoint = tmp_path / "sft.ckpt"  # the layout pipeline.training.checkpoint.load_planner reads
+    checkpoint = tmp_path / "sft.ckpt"
     torch.save({"hyper_parameters": {"config": to_dict(cfg)},
                 "state_dict": {f"model.{k}": v for k, v in small_planner().state_dict().items()}}, checkpoint)
+    return data, checkpoint
+
+
+def test_stage_evaluates_a_checkpoint_on_test_shards_and_logs_to_mlflow(tmp_path):
+    from stages.evaluate import main
+
+    data, checkpoint = stage_inputs(tmp_path, 3)
     out, uri = tmp_path / "evaluate", f"sqlite:///{tmp_path / 'mlruns.db'}"
     main([f"data.out={data}", f"eval.checkpoint={checkpoint}", f"eval.out={out}", f"tracking.tracking_uri={uri}",
           "eval.best_of=2", "eval.batch_size=2", "eval.sweep=goals", "eval.sweep_radii=[1.2]", "eval.figures=1"])

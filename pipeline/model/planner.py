@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import torch
 from torch import nn
 
@@ -22,15 +24,16 @@ from pipeline.scene import HISTORY_STEPS
 from pipeline.tokens import ACTION_TOKENS, TrajectoryTokenizer
 
 
-class GoalPasses:
+class GoalPasses(ABC):
     """The goal posterior from a pass over a fully masked action block, for any planner with the cached path
     (`tokenizer`, `action_logits`): the torch Planner and pipeline.deploy's onnxruntime planner."""
 
     tokenizer: TrajectoryTokenizer
 
+    @abstractmethod
     def action_logits(self, cache: PromptCache, action_tokens: torch.Tensor,
                       rows: torch.Tensor | None = None) -> torch.Tensor:
-        raise NotImplementedError
+        """(B', 16) ids -> (B', 16, V) logits; `rows` maps each action row to its prompt row (None: row i)."""
 
     def goal_log_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
         """(B', n_x, n_y) log p(x8, y8) from a pass over a fully masked action block."""
