@@ -74,3 +74,21 @@ def test_previous_frames_and_the_alternation_follow_each_egos_stream_in_any_orde
     assert previous == [2, None, 1, None, None, 6, 0, 3]
     # ego a/1: 1.0 full, 1.5 lite, 2.0 full, 2.5 lite, 3.0 full; a/2: 1.5 full, 2.0 lite; b/1: full
     assert lite_frames(previous) == [False, False, True, False, False, False, True, True]
+
+
+def test_a_plan_on_a_circle_carried_one_step_is_the_same_circle_seen_from_half_a_second_on():
+    radius, w = 30.0, 0.2  # metres, rad/s
+
+    def arc(t):  # poses along the circle in the frame of the pose at t = 0
+        return torch.stack([radius * torch.sin(w * t), radius * (1 - torch.cos(w * t)), w * t], dim=-1)
+
+    t = 0.5 * torch.arange(1, 10, dtype=torch.float64)
+    previous_plan = arc(t[:8])[:, :2][None]  # t = 0.5 ... 4.0 s, seen at t = 0
+    now = arc(t[:1])[0]  # the ego at t = 0.5 s, in the t = 0 frame
+    c, s = torch.cos(now[2]), torch.sin(now[2])
+    to_now = lambda p: torch.stack([c * (p[..., 0] - now[0]) + s * (p[..., 1] - now[1]),  # noqa: E731
+                                    -s * (p[..., 0] - now[0]) + c * (p[..., 1] - now[1])], dim=-1)
+    origin = torch.zeros(1, 2, dtype=torch.float64)
+    previous_pose = torch.cat([to_now(origin), -now[2:].reshape(1, 1)], dim=-1)  # the t = 0 pose from t = 0.5 s
+    carried = carry_plan(previous_plan, previous_pose)
+    assert torch.allclose(carried[0], to_now(arc(t[1:8])[:, :2]), atol=1e-9)
