@@ -51,21 +51,21 @@ def main() -> None:
     previous = previous_frames(samples)
     lite = lite_frames(previous)
 
-    full_xy, full_poses = [], []
+    full_poses = []
     with torch.no_grad():
         for start in range(0, len(samples), BATCH):  # full-step plans for every frame
             batch = samples[start : start + BATCH]
             tokens = plan(planner, inputs_from_samples(batch, planner.spec), decode).final_tokens[:, 0, 0]
             full_poses.append(planner.tokenizer.to_poses(tokens).double().numpy())
-            full_xy.append(planner.tokenizer.detokenize(tokens))
-        full_xy_all, full = torch.cat(full_xy), np.concatenate(full_poses)
+        full = np.concatenate(full_poses)
+        full_xy = torch.from_numpy(full[..., :2]).float()
         asd = full.copy()
         lite_idx = [i for i, is_lite in enumerate(lite) if is_lite]
         for start in range(0, len(lite_idx), BATCH):  # lite-step frames from the full plan of the frame before
             idx = lite_idx[start : start + BATCH]
             batch = [samples[i] for i in idx]
             prev_pose = torch.tensor(np.stack([s.ego_history[-2, :3] for s in batch]), dtype=torch.float32)
-            carried = carry_plan(full_xy_all[[previous[i] for i in idx]], prev_pose)
+            carried = carry_plan(full_xy[[previous[i] for i in idx]], prev_pose)
             cache = planner.encode_prompt(inputs_from_samples(batch, planner.spec))
             tokens = lite_plan(planner, cache, carried, decode, k_edit=args.k_edit).final
             asd[idx] = planner.tokenizer.to_poses(tokens).double().numpy()
@@ -79,12 +79,12 @@ def main() -> None:
                 scores[m].append(got[m])
     scores = {m: np.concatenate(v) for m, v in scores.items()}  # (N, 2): full pipeline, ASD
     on_lite = np.asarray(lite)
-    clusters = [f"{s.meta['log']}|{s.meta['ego_id']}" for s in samples]
+    clusters = [s.ego_cluster for s in samples]
     lite_boot = ClusterBootstrap([c for c, is_lite in zip(clusters, lite) if is_lite], 2000)
     all_boot = ClusterBootstrap(clusters, 2000)
 
     inputs = inputs_from_samples(samples[1:2], planner.spec)
-    carried = carry_plan(full_xy_all[:1], torch.zeros(1, 3))
+    carried = carry_plan(full_xy[:1], torch.zeros(1, 3))
     with torch.no_grad():
         full_ms = timed_ms(lambda: plan_cached(planner, planner.encode_prompt(inputs), decode), args.frames, 5)
         lite_ms = timed_ms(lambda: lite_plan(planner, planner.encode_prompt(inputs), carried, decode,

@@ -31,6 +31,14 @@ def shard_urls(location: str, split: str) -> tuple[list[str], dict[str, int]]:
     return urls, dict(zip(urls, (s["samples"] for s in shards)))
 
 
+def _split_shards(location: str, split: str) -> tuple[list[str], dict[str, int]]:
+    """shard_urls for a split that must have shards to stream."""
+    urls, counts = shard_urls(location, split)
+    if not urls:
+        raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
+    return urls, counts
+
+
 def _expand_shards(src: Iterator[dict], expected: dict[str, int] | None) -> Iterator[dict[str, Any]]:
     for item in src:
         yield from iter_records(item["url"], None if expected is None else expected.get(item["url"]))
@@ -92,9 +100,7 @@ def training_stream(location: str, split: str = "train", *, shuffle: bool = True
                     seed: int = 0, decode: bool = True) -> wds.DataPipeline:
     """Samples of one split of a prepared folder, as an IterableDataset for torch's DataLoader
     (`batch_size=None` with a collate step composed on, or a `collate_fn` that takes lists of Samples)."""
-    urls, counts = shard_urls(location, split)
-    if not urls:
-        raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
+    urls, counts = _split_shards(location, split)
     return sample_pipeline(urls, expected_samples=counts, shuffle=shuffle, shuffle_buffer=shuffle_buffer, seed=seed,
                            decode=decode)
 
@@ -105,9 +111,7 @@ def endless_samples(location: str, split: str = "train", *, shuffle_buffer: int 
     `skip` records: a resumed run's fast-forward. Whole epochs are skipped by the manifest's counts without
     opening a shard (an epoch's shards and their counts fix its length); the rest of the skip is read without
     decoding."""
-    urls, counts = shard_urls(location, split)
-    if not urls:
-        raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
+    urls, counts = _split_shards(location, split)
     first_epoch = 0
     while (length := sum(counts[u] for u in epoch_shards(urls, seed=seed, epoch=first_epoch))) and skip >= length:
         skip -= length

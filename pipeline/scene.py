@@ -118,6 +118,11 @@ class Sample:
         return EgoParams(**self.meta.get("ego", {}))
 
     @property
+    def ego_cluster(self) -> str:
+        """log|ego_id: one ego's frames in one log, which score alike (the bootstrap's cluster)."""
+        return f"{self.meta['log']}|{self.meta['ego_id']}"
+
+    @property
     def key(self) -> str:
         """A stable identifier: source, log/window, ego and time."""
         m = self.meta

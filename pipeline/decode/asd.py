@@ -67,10 +67,11 @@ def lite_plan(planner: GoalPasses, cache: PromptCache, carried_xy: torch.Tensor,
 def previous_frames(samples: Sequence[Sample]) -> list[int | None]:
     """For each sample, the index of the sample one plan step (0.5 s) earlier of the same ego in the same log,
     if `samples` holds it; None where the stream of that ego starts (or has a gap)."""
-    index = {(s.meta["log"], str(s.meta["ego_id"]), round(float(s.meta["t0"]) / PLAN_DT)): i
-             for i, s in enumerate(samples)}
-    return [index.get((s.meta["log"], str(s.meta["ego_id"]), round(float(s.meta["t0"]) / PLAN_DT) - 1))
-            for s in samples]
+    def step(s: Sample) -> int:
+        return round(float(s.meta["t0"]) / PLAN_DT)
+
+    index = {(s.ego_cluster, step(s)): i for i, s in enumerate(samples)}
+    return [index.get((s.ego_cluster, step(s) - 1)) for s in samples]
 
 
 def lite_frames(previous: Sequence[int | None]) -> list[bool]:

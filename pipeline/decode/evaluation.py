@@ -228,7 +228,7 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
                 result.rows.append({**{name: _pick(scores, i, j) for j, name in enumerate(BASELINES)},
                                     "draft": _pick(scores, i, nb), "autoedit": _pick(scores, i, nb + g),
                                     f"best_of_{g}": _pick(scores, i, best)})
-                group = f"{sample.meta.get('log')}|{sample.meta.get('ego_id')}"
+                group = sample.ego_cluster
                 result.keys.append(sample.key)
                 result.groups.append(group)
                 result.goals_valid.append(int(valid[i].sum()))

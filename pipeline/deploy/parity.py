@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 
 from pipeline.config import DecodeConfig
+from pipeline.decode.evaluation import decode_config
 from pipeline.decode.plan import plan
 from pipeline.model.inputs import PlannerInputs
 from pipeline.model.planner import GoalPasses, Planner
@@ -31,9 +32,9 @@ def parity_report(planner: Planner, runtime: GoalPasses, inputs: PlannerInputs, 
                            generator=torch.Generator().manual_seed(seed))
     goal_gap, goal_support = _logit_gap(planner.goal_log_posterior(ref_cache), runtime.goal_log_posterior(cache))
     step_gap, step_support = _logit_gap(planner.action_logits(ref_cache, tokens), runtime.action_logits(cache, tokens))
-    greedy = DecodeConfig(**{**{k: getattr(decode, k) for k in DecodeConfig.__dataclass_fields__}, "greedy": True})
+    greedy = decode_config(decode, greedy=True)
     ref, got = plan(planner, inputs, greedy), plan(runtime, inputs, greedy)
-    poses_gap = (planner.tokenizer.to_poses(ref.final_tokens) - planner.tokenizer.to_poses(got.final_tokens))
+    xy_gap = planner.tokenizer.detokenize(ref.final_tokens) - planner.tokenizer.detokenize(got.final_tokens)
     return {
         "scenes": inputs.batch_size,
         "n_goals": int(greedy.n_goals),
@@ -45,5 +46,5 @@ def parity_report(planner: Planner, runtime: GoalPasses, inputs: PlannerInputs, 
         "goals_equal": float((ref.goals.tokens == got.goals.tokens).all(-1).float().mean()),
         "drafted_tokens_equal": float((ref.drafted_tokens == got.drafted_tokens).float().mean()),
         "final_tokens_equal": float((ref.final_tokens == got.final_tokens).float().mean()),
-        "final_waypoint_max_diff_m": float(poses_gap[..., :2].norm(dim=-1).max()),
+        "final_waypoint_max_diff_m": float(xy_gap.norm(dim=-1).max()),
     }
