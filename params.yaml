@@ -74,6 +74,7 @@ model:
   coordinate_peak: true
   route_points: 0
   route_spacing: 5.0
+  route_aux_points: 0
 loss:
   use_dlm: true
   use_sap: true
@@ -86,6 +87,7 @@ loss:
   r_dac: 1.0
   eps_safe: 0.5
   field_margin: 0.0
+  lambda_route_aux: 1.0
 train:
   max_steps: 300
   batch_size: 16

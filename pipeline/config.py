@@ -109,6 +109,10 @@ class ModelConfig:
     # centreline (map.route, which NAVSIM and PDM-Closed also use), route_spacing metres apart from the ego onward.
     route_points: int = 0
     route_spacing: float = 5.0
+    # A training-only auxiliary head (pipeline.model.route_aux): this many route centreline points, route_spacing
+    # metres apart, regressed from the prompt embeddings (cameras, instruction, ego; no route tokens), so that the
+    # camera encoder learns the lane geometry the route tokens would give. 0 = off (the paper); plans never read it.
+    route_aux_points: int = 0
 
 
 @dataclass
@@ -127,6 +131,7 @@ class LossConfig:
     # About the ego's half-width (the Pacifica's 1.15 m; NGSIM's vehicles 1.04 m at the median) makes the cost
     # grow with how far the ego's side overhangs the edge rather than its centre.
     field_margin: float = 0.0
+    lambda_route_aux: float = 1.0  # weight of the auxiliary route loss where model.route_aux_points > 0
 
 
 @dataclass

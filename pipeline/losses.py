@@ -8,6 +8,9 @@
   field of the sample's drivable area, with the log barrier -log(1 - p) C, summed over waypoints and cells.
   With loss.field_margin > 0 the area is first eroded by that many metres (see eroded_drivable).
 
+With model.route_aux_points > 0 the objective adds λ_route_aux L_route_aux, a training-only auxiliary term (not the
+paper's): the route centreline ahead regressed from the prompt embeddings (pipeline.model.route_aux).
+
 The cost field is per sample and is built in the data loader (`TargetBuilder`): 12-18 ms a sample on the
 default 544 x 256 grid with NGSIM maps on a 2-core CPU, about half of it the EDT. The field loss itself never
 forms the (B, 8, n_x, n_y) product (see field_log_barrier): ~17 ms forward + backward for a batch of 32.
@@ -27,7 +30,7 @@ from scipy import ndimage
 
 from data_prep.errors import DataError
 from pipeline.config import LossConfig
-from pipeline.model.inputs import PlannerInputs
+from pipeline.model.inputs import POSITION_SCALE, PlannerInputs, route_features
 from pipeline.model.planner import Planner
 from pipeline.scene import DRIVABLE_POLYGON_TYPES, FUTURE_STEPS, MapData, Sample
 from pipeline.tokens import TrajectoryTokenizer, headings_from_waypoints
@@ -236,6 +239,8 @@ class SupervisedTargets:
     clamped: torch.Tensor  # (B, 16) bool: expert coordinate outside the token range
     cost: torch.Tensor | None  # (B, n_x, n_y) float32 DAC cost field (None when the field loss is off)
     field_valid: torch.Tensor | None  # (B,) bool: the sample has drivable area on the grid
+    route_xy: torch.Tensor | None = None  # (B, K, 2) float32 route points in metres (None: no auxiliary route head)
+    route_valid: torch.Tensor | None = None  # (B, K) bool: the point lies on the route
 
     def to(self, device: torch.device | str) -> "SupervisedTargets":
         move = lambda t: None if t is None else t.to(device)  # noqa: E731
@@ -243,21 +248,25 @@ class SupervisedTargets:
 
 
 class TargetBuilder:
-    """Samples -> SupervisedTargets, in the data loader: the expert's tokens and, when the field loss is on,
-    each sample's DAC cost field (a sample with no drivable cell on the grid, after erosion by
-    loss.field_margin, gets field_valid False)."""
+    """Samples -> SupervisedTargets, in the data loader: the expert's tokens; when the field loss is on, each
+    sample's DAC cost field (a sample with no drivable cell on the grid, after erosion by loss.field_margin, gets
+    field_valid False); with `route_aux_points` > 0, the auxiliary head's route points."""
 
-    def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig):
+    def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig, route_aux_points: int = 0,
+                 route_spacing: float = 5.0):
         _check_loss_config(cfg)
         self.tokenizer, self.cfg = tokenizer, cfg
         self.rasterize = DrivableRasterizer(tokenizer) if cfg.use_field else None
+        self.route_aux_points, self.route_spacing = route_aux_points, route_spacing
 
     def __call__(self, samples: Sequence[Sample]) -> SupervisedTargets:
-        return targets_from_samples(samples, self.tokenizer, self.cfg, self.rasterize)
+        return targets_from_samples(samples, self.tokenizer, self.cfg, self.rasterize, self.route_aux_points,
+                                    self.route_spacing)
 
 
 def targets_from_samples(samples: Sequence[Sample], tokenizer: TrajectoryTokenizer, cfg: LossConfig,
-                         rasterize: DrivableRasterizer | None = None) -> SupervisedTargets:
+                         rasterize: DrivableRasterizer | None = None, route_aux_points: int = 0,
+                         route_spacing: float = 5.0) -> SupervisedTargets:
     xy = []
     for s in samples:
         e = np.asarray(s.expert)
@@ -277,7 +286,20 @@ def targets_from_samples(samples: Sequence[Sample], tokenizer: TrajectoryTokeniz
             else np.zeros(r.shape, np.float32)
             for r in rasters
         ]))
-    return SupervisedTargets(expert_xy, tok.tokens, tok.clamped, cost, valid)
+    route_xy = route_valid = None
+    if route_aux_points:
+        feats, on_route = zip(*(route_features(np.asarray(s.map.route, np.float64), route_aux_points, route_spacing)
+                                for s in samples))
+        route_xy = torch.from_numpy(np.stack(feats)[..., :2] * POSITION_SCALE)
+        route_valid = torch.from_numpy(np.stack(on_route))
+    return SupervisedTargets(expert_xy, tok.tokens, tok.clamped, cost, valid, route_xy, route_valid)
+
+
+def route_aux_loss(predicted: torch.Tensor, route_xy: torch.Tensor, route_valid: torch.Tensor) -> torch.Tensor:
+    """Huber loss (1 m: quadratic below, linear above) on the route points' x and y in metres, averaged over the
+    points on the route; 0 where a batch has none."""
+    per_point = F.huber_loss(predicted, route_xy.to(predicted.dtype), reduction="none", delta=1.0).sum(-1)
+    return (per_point * route_valid).sum() / route_valid.sum().clamp(min=1)
 
 
 def _check_loss_config(cfg: LossConfig) -> None:
@@ -286,7 +308,8 @@ def _check_loss_config(cfg: LossConfig) -> None:
     if not 0 < cfg.beta_min <= cfg.beta_max:
         raise ValueError(f"loss.beta_min/beta_max: expected 0 < beta_min <= beta_max, got {cfg.beta_min}, "
                          f"{cfg.beta_max}")
-    for name in ("alpha_max_deg", "lambda_sap", "lambda_field", "r_dac", "eps_safe", "field_margin"):
+    for name in ("alpha_max_deg", "lambda_sap", "lambda_field", "r_dac", "eps_safe", "field_margin",
+                 "lambda_route_aux"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"loss.{name}: expected >= 0, got {getattr(cfg, name)}")
 
@@ -301,8 +324,8 @@ class SupervisedObjective:
 
     def __call__(self, model: Planner, inputs: PlannerInputs, targets: SupervisedTargets,
                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """-> {"loss", and per enabled term "dlm"/"sap"/"field", "dlm_acc"/"sap_acc", "mask_rate",
-        "sap_clamped"} (scalars)."""
+        """-> {"loss", and per enabled term "dlm"/"sap"/"field"/"route_aux", "dlm_acc"/"sap_acc", "mask_rate",
+        "sap_clamped"} (scalars). The route_aux term is on where the model has the auxiliary route head."""
         cfg, tok = self.cfg, self.tokenizer
         clean = targets.tokens
         b = clean.shape[0]
@@ -316,11 +339,18 @@ class SupervisedObjective:
             perturbed = tok.tokenize(perturbed_xy)
             blocks.append(perturbed.tokens)
             out["sap_clamped"] = perturbed.clamped.sum().float()
-        cache = model.encode_prompt(inputs)
+        if model.route_aux is None:
+            cache = model.encode_prompt(inputs)
+        else:
+            if targets.route_xy is None or targets.route_valid is None:
+                raise ValueError("model.route_aux_points is set but the targets carry no route points (build "
+                                 "them with TargetBuilder and the model's route_aux_points)")
+            cache, route_xy = model.encode_prompt_with_route_aux(inputs)
+            out["route_aux"] = route_aux_loss(route_xy, targets.route_xy, targets.route_valid)
         rows = torch.arange(b, device=clean.device).repeat(len(blocks))
         logits = model.action_logits(cache, torch.cat(blocks), rows).split(b)
 
-        loss = logits[0].new_zeros(())
+        loss = logits[0].new_zeros(()) + cfg.lambda_route_aux * out.get("route_aux", 0.0)
         if cfg.use_dlm or cfg.use_field:
             dlm_logits = logits[0]
             if cfg.use_dlm:

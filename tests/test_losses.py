@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -8,7 +9,7 @@ import torch
 from data_prep.errors import DataError
 from pipeline.config import LossConfig, ModelConfig, TokenConfig
 from pipeline.losses import (
-    DrivableRasterizer, SupervisedObjective, TargetBuilder, arc_lengths, dac_cost_field, eroded_drivable,
+    DrivableRasterizer, SupervisedObjective, TargetBuilder, route_aux_loss, arc_lengths, dac_cost_field, eroded_drivable,
     field_log_barrier, field_loss, mask_tokens, perturb, rescale_progress, rotate, token_cross_entropy,
 )
 from pipeline.model.inputs import inputs_from_samples
@@ -358,3 +359,84 @@ def test_supervised_loss_trains_the_planner():
         opt.step()
         first = first if first is not None else float(out["loss"].detach())
     assert float(out["loss"].detach()) < 0.6 * first
+
+
+# --- the auxiliary route head (training only) --------------------------------------------------------------
+
+AUX_MODEL = dataclasses.replace(MODEL, route_aux_points=4)
+
+
+def route_sample(i: int, route: np.ndarray) -> Sample:
+    s = sample(i)
+    s.map = MapData(s.map.polygons, [], route.astype(np.float32), [])
+    return s
+
+
+def test_route_aux_targets_hand_case():
+    # Points every 5 m from the ego's projection (x = 0) along y = 1 to x = 12: three of four on the route.
+    tok = TrajectoryTokenizer(TOKENS)
+    s = route_sample(0, np.array([[-10.0, 1.0], [12.0, 1.0]]))
+    t = TargetBuilder(tok, LossConfig(), route_aux_points=4, route_spacing=5.0)([s, route_sample(1, np.zeros((1, 2)))])
+    assert t.route_valid.tolist() == [[True, True, True, False], [False] * 4]
+    torch.testing.assert_close(t.route_xy[0, :3], torch.tensor([[0.0, 1.0], [5.0, 1.0], [10.0, 1.0]]))
+    assert TargetBuilder(tok, LossConfig())([s]).route_xy is None
+
+
+def test_route_aux_loss_hand_case():
+    predicted = torch.tensor([[[0.5, 0.0], [3.0, 0.0], [100.0, 100.0]]])
+    target = torch.zeros(1, 3, 2)
+    valid = torch.tensor([[True, True, False]])
+    # Huber with a 1 m knee: 0.5 * 0.5^2 = 0.125 for the first point, 3 - 0.5 = 2.5 for the second; the third
+    # is off the route and counts for nothing.
+    torch.testing.assert_close(route_aux_loss(predicted, target, valid), torch.tensor((0.125 + 2.5) / 2))
+    assert float(route_aux_loss(predicted, target, torch.zeros(1, 3, dtype=torch.bool))) == 0.0
+
+
+def aux_batch(cfg: LossConfig):
+    tok = TrajectoryTokenizer(TOKENS)
+    torch.manual_seed(0)
+    spec = resolve_spec(AUX_MODEL)
+    planner = Planner(spec, tok)
+    route = np.array([[-10.0, 0.5], [40.0, 2.0]])
+    samples = [route_sample(i, route + [0.0, i]) for i in range(3)]
+    targets = TargetBuilder(tok, cfg, spec.route_aux_points, spec.route_spacing)(samples)
+    return planner, tok, inputs_from_samples(samples, spec), targets
+
+
+def test_route_aux_term_joins_the_objective():
+    cfg = LossConfig(lambda_route_aux=0.7)
+    planner, tok, inputs, targets = aux_batch(cfg)
+    out = SupervisedObjective(tok, cfg)(planner, inputs, targets, torch.Generator().manual_seed(5))
+    cache, predicted = planner.encode_prompt_with_route_aux(inputs)
+    torch.testing.assert_close(out["route_aux"], route_aux_loss(predicted, targets.route_xy, targets.route_valid))
+    torch.testing.assert_close(out["loss"], out["dlm"] + 0.5 * out["sap"] + 0.1 * out["field"]
+                               + 0.7 * out["route_aux"])
+    # The same prompt cache as the plain encoding: plans never see the head.
+    plain = planner.encode_prompt(inputs)
+    for a, b in zip(cache.keys + cache.values, plain.keys + plain.values):
+        torch.testing.assert_close(a, b)
+    # The head's loss alone reaches the camera encoder (it is what the term is for) but not the action head.
+    planner.zero_grad()
+    out["route_aux"].backward()
+    assert planner.camera_encoder.patch.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in planner.action_head.parameters())
+    with pytest.raises(ValueError, match="no route points"):
+        SupervisedObjective(tok, cfg)(planner, inputs, make_batch(cfg)[3])
+    with pytest.raises(ValueError, match="lambda_route_aux"):
+        SupervisedObjective(tok, LossConfig(lambda_route_aux=-1.0))
+
+
+def test_route_aux_head_learns_the_route():
+    cfg = LossConfig(use_sap=False, use_field=False)
+    planner, tok, inputs, targets = aux_batch(cfg)
+    objective = SupervisedObjective(tok, cfg)
+    opt = torch.optim.Adam(planner.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    first = None
+    for _ in range(40):
+        out = objective(planner, inputs, targets, g)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        first = first if first is not None else float(out["route_aux"].detach())
+    assert float(out["route_aux"].detach()) < 0.2 * first

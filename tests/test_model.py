@@ -1,3 +1,4 @@
+import dataclasses
 import math
 from dataclasses import replace
 
@@ -211,6 +212,26 @@ def test_parameter_counts_cover_every_parameter():
     assert sum(counts[c] for c in parts) == counts["total"] == sum(p.numel() for p in planner.parameters())
     d, spec = 32, planner.spec
     assert counts["action_ffn"] == spec.n_layers * (3 * d * spec.action_ffn_hidden + d)  # SwiGLU + its norm
+
+
+def test_route_aux_head_is_counted_apart_and_absent_by_default():
+    plain = small_planner()
+    assert plain.route_aux is None and not any(n.startswith("route_aux.") for n in plain.state_dict())
+    torch.manual_seed(0)
+    aux = Planner(resolve_spec(dataclasses.replace(SMALL_MODEL, route_aux_points=5)), TrajectoryTokenizer(SMALL_TOKENS))
+    counts, base = parameter_counts(aux), parameter_counts(plain)
+    assert counts["route_aux"] == sum(p.numel() for p in aux.route_aux.parameters()) > 0
+    assert counts["backbone"] == base["backbone"] and counts["total"] == base["total"] + counts["route_aux"]
+    # With its last layer at zero the head predicts the straight road ahead: point k at k * route_spacing metres.
+    last = aux.route_aux.out[-1]
+    torch.nn.init.zeros_(last.weight), torch.nn.init.zeros_(last.bias)
+    straight = aux.route_aux(torch.randn(2, 7, 32), torch.ones(2, 7, dtype=torch.bool))
+    spacing = aux.spec.route_spacing
+    torch.testing.assert_close(straight, torch.tensor([[k * spacing, 0.0] for k in range(5)]).expand(2, 5, 2))
+    with pytest.raises(ValueError, match="no auxiliary route head"):
+        plain.encode_prompt_with_route_aux(random_inputs(plain, 1))
+    with pytest.raises(ValueError, match="model.route_aux_points"):
+        resolve_spec(dataclasses.replace(SMALL_MODEL, route_aux_points=-1))
 
 
 # --- inputs ----------------------------------------------------------------------------------------------

@@ -54,7 +54,7 @@ def make_sample(i: int, split: str) -> Sample:
         ego_history=np.c_[np.zeros((4, 3)), np.full((4, 1), speed), np.zeros((4, 3))].astype(np.float32),
         command=1, instruction="keep lane" if i % 2 else "turn left at the intersection",
         expert=np.c_[xy, heading].astype(np.float32), agents=Agents.empty(),
-        map=MapData([MapPolygon("r", "ROADBLOCK", road)], [], np.zeros((0, 2), np.float32), []),
+        map=MapData([MapPolygon("r", "ROADBLOCK", road)], [], np.array([[-50, 0], [100, 0]], np.float32), []),
         cameras=rng.integers(0, 256, (2, 3, 16, 32, 3), dtype=np.uint8),
         meta={"source": "test", "log": f"log{i // 3}", "ego_id": str(i), "t0": float(i), "split": split},
     )
@@ -161,6 +161,17 @@ def test_dlm_only_run_has_only_its_terms(data_dir, tmp_path):
     assert list(curve(tmp_path / "loss_curve.csv")[0]) == ["step", "dlm", "total"]
     assert {"dlm", "dlm_acc", "token_acc"} <= set(result.metrics["test"])
     assert not {"sap", "field", "sap_acc"} & set(result.metrics["test"])
+
+
+def test_route_aux_run_logs_its_term_in_the_total(data_dir, tmp_path):
+    result = train_sft(config(data_dir, tmp_path, "model.route_aux_points=4", "loss.lambda_route_aux=0.5",
+                              "train.max_steps=2"), tracking=False)
+    rows = curve(tmp_path / "loss_curve.csv")
+    assert list(rows[0]) == ["step", "dlm", "sap", "field", "route_aux", "total"]
+    for r in rows:
+        total = float(r["dlm"]) + 0.5 * float(r["sap"]) + 0.1 * float(r["field"]) + 0.5 * float(r["route_aux"])
+        assert float(r["total"]) == pytest.approx(total, rel=1e-4)
+    assert result.metrics["test"]["route_aux"] > 0
 
 
 def test_resume_refuses_other_data(data_dir, straight_run, tmp_path):

@@ -35,7 +35,7 @@ WORD_IDS = {w: i for i, w in enumerate(WORDS)}
 _WORD = re.compile(r"[a-z]+(?:-[a-z]+)?")
 
 EGO_FEATURES = 10  # per history frame, see ego_features()
-_POS_SCALE, _VEL_SCALE, _ACC_SCALE, _YAW_RATE_SCALE = 10.0, 10.0, 3.0, 0.5  # rough magnitudes -> O(1)
+POSITION_SCALE, _VEL_SCALE, _ACC_SCALE, _YAW_RATE_SCALE = 10.0, 10.0, 3.0, 0.5  # rough magnitudes -> O(1)
 _F = {name: i for i, name in enumerate(EGO_HISTORY_FIELDS)}
 ROUTE_FEATURES = 4  # per route point: x, y (scaled like positions), sin and cos of the route's direction there
 
@@ -55,7 +55,7 @@ def ego_features(history: np.ndarray) -> np.ndarray:
     v = history[:, [_F["vx"], _F["vy"]]]
     return np.concatenate(
         [
-            history[:, [_F["x"], _F["y"]]] / _POS_SCALE,
+            history[:, [_F["x"], _F["y"]]] / POSITION_SCALE,
             np.sin(h)[:, None], np.cos(h)[:, None],
             v / _VEL_SCALE,
             history[:, [_F["ax"], _F["ay"]]] / _ACC_SCALE,
@@ -81,7 +81,7 @@ def route_features(route: np.ndarray, points: int, spacing: float) -> tuple[np.n
     ahead = shapely.get_coordinates(shapely.line_interpolate_point(line, np.minimum(s + 0.5, line.length)))
     behind = shapely.get_coordinates(shapely.line_interpolate_point(line, np.maximum(s - 0.5, 0.0)))
     yaw = np.arctan2(*(ahead - behind)[:, ::-1].T)
-    feats[valid] = np.c_[xy / _POS_SCALE, np.sin(yaw), np.cos(yaw)]
+    feats[valid] = np.c_[xy / POSITION_SCALE, np.sin(yaw), np.cos(yaw)]
     return feats, valid
 
 

@@ -18,6 +18,7 @@ from pipeline.model.backbone import PlannerBlock, attention_mask, prompt_mask
 from pipeline.model.coordinates import CoordinateEmbedding, CoordinateHead
 from pipeline.model.inputs import EGO_FEATURES, PAD, ROUTE_FEATURES, WORDS, PlannerInputs, cameras_to_float
 from pipeline.model.kv import PromptCache
+from pipeline.model.route_aux import RouteAuxHead
 from pipeline.model.spec import ModelSpec, resolve_spec
 from pipeline.model.vit import CameraEncoder
 from pipeline.scene import HISTORY_STEPS
@@ -55,6 +56,8 @@ class Planner(GoalPasses, nn.Module):
         self.instruction_emb = nn.Embedding(len(WORDS), d)
         self.ego_proj = nn.Linear(EGO_FEATURES, d)
         self.route_proj = nn.Linear(ROUTE_FEATURES, d) if spec.route_points else None
+        self.route_aux = (RouteAuxHead(d, spec.n_heads, spec.route_aux_points, spec.route_spacing)
+                          if spec.route_aux_points else None)
         self.action_emb = CoordinateEmbedding(tokenizer, d, spec.coordinate_frequencies)
         self.pos_emb = nn.Parameter(torch.zeros(spec.prompt_length + ACTION_TOKENS, d))
         last = spec.n_layers - 1
@@ -105,7 +108,18 @@ class Planner(GoalPasses, nn.Module):
 
     # --- cached path --------------------------------------------------------------------------------------
     def encode_prompt(self, inputs: PlannerInputs) -> PromptCache:
+        return self._encode(*self.embed_prompt(inputs))
+
+    def encode_prompt_with_route_aux(self, inputs: PlannerInputs) -> tuple[PromptCache, torch.Tensor]:
+        """Training with model.route_aux_points: the prompt cache and the auxiliary head's route points
+        (B, K, 2) in metres, from the same prompt embeddings."""
+        if self.route_aux is None:
+            raise ValueError("encode_prompt_with_route_aux: the planner has no auxiliary route head "
+                             "(model.route_aux_points = 0)")
         x, valid = self.embed_prompt(inputs)
+        return self._encode(x, valid), self.route_aux(x, valid)
+
+    def _encode(self, x: torch.Tensor, valid: torch.Tensor) -> PromptCache:
         mask = prompt_mask(valid)
         keys, values = [], []
         for block in self.blocks:
@@ -157,6 +171,7 @@ def build_planner(cfg: Config) -> Planner:
 
 
 _COMPONENTS = (  # (component, parameter-name predicate), first match wins
+    ("route_aux", lambda n: n.startswith("route_aux.")),
     ("vit_projection", lambda n: n.startswith("camera_encoder.proj.")),
     ("vit", lambda n: n.startswith("camera_encoder.")),
     ("prompt_embeddings", lambda n: n.split(".")[0] in ("instruction_emb", "ego_proj", "route_proj", "pos_emb")),
@@ -169,8 +184,8 @@ _COMPONENTS = (  # (component, parameter-name predicate), first match wins
 
 
 def parameter_counts(model: Planner) -> dict[str, int]:
-    """Parameters by component, plus `camera_encoder` (ViT + projection), `backbone` (the rest) and `total`.
-    Works on the meta device."""
+    """Parameters by component, plus `camera_encoder` (ViT + projection), `backbone` (the rest but the
+    training-only `route_aux` head) and `total` (all). Works on the meta device."""
     counts = {name: 0 for name, _ in _COMPONENTS}
     for pname, p in model.named_parameters():
         component = next((c for c, pred in _COMPONENTS if pred(pname)), None)
@@ -178,6 +193,6 @@ def parameter_counts(model: Planner) -> dict[str, int]:
             raise KeyError(f"parameter '{pname}' belongs to no component")
         counts[component] += p.numel()
     counts["camera_encoder"] = counts["vit"] + counts["vit_projection"]
-    counts["backbone"] = sum(counts[c] for c, _ in _COMPONENTS) - counts["camera_encoder"]
-    counts["total"] = counts["camera_encoder"] + counts["backbone"]
+    counts["backbone"] = sum(counts[c] for c, _ in _COMPONENTS) - counts["camera_encoder"] - counts["route_aux"]
+    counts["total"] = counts["camera_encoder"] + counts["backbone"] + counts["route_aux"]
     return counts

@@ -45,6 +45,7 @@ class ModelSpec:
     coordinate_peak: bool
     route_points: int
     route_spacing: float
+    route_aux_points: int
 
     @property
     def patch_grid(self) -> tuple[int, int]:
@@ -80,13 +81,17 @@ def resolve_spec(cfg: ModelConfig) -> ModelSpec:
         values[f.name] = v
     spec = ModelSpec(**values)
     for name, value in values.items():
-        if name not in ("dropout", "coordinate_frequencies", "coordinate_peak", "route_points") and value <= 0:
+        if name not in ("dropout", "coordinate_frequencies", "coordinate_peak", "route_points",
+                        "route_aux_points") and value <= 0:
             raise ValueError(f"model.{name}: expected a positive value, got {value}")
     if spec.coordinate_frequencies < 0:
         raise ValueError(f"model.coordinate_frequencies: expected >= 0 (0 = plain embedding and head), "
                          f"got {spec.coordinate_frequencies}")
     if spec.route_points < 0:
         raise ValueError(f"model.route_points: expected >= 0 (0 = no route tokens), got {spec.route_points}")
+    if spec.route_aux_points < 0:
+        raise ValueError(f"model.route_aux_points: expected >= 0 (0 = no auxiliary route head), "
+                         f"got {spec.route_aux_points}")
     if not 0.0 <= spec.dropout < 1.0:
         raise ValueError(f"model.dropout: expected a probability in [0, 1), got {spec.dropout}")
     for d_name, h_name in (("d_model", "n_heads"), ("vit_d_model", "vit_heads")):

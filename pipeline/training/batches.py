@@ -47,12 +47,13 @@ class Skip:
 
 
 class BatchCollator:
-    """Samples -> Batch: the prompt inputs and the supervised targets (tokens, and the DAC cost field when the
-    field loss is on). Runs in the loader workers, where the per-sample rasterisation is spread out."""
+    """Samples -> Batch: the prompt inputs and the supervised targets (tokens, the DAC cost field when the
+    field loss is on, the route points for the auxiliary route head when the model has one). Runs in the loader workers, where the per-sample rasterisation is spread out."""
 
     def __init__(self, cfg: Config):
         self.spec = resolve_spec(cfg.model)
-        self.targets = TargetBuilder(TrajectoryTokenizer(cfg.tokens), cfg.loss)
+        self.targets = TargetBuilder(TrajectoryTokenizer(cfg.tokens), cfg.loss, self.spec.route_aux_points,
+                                     self.spec.route_spacing)
 
     def __call__(self, samples: Sequence[Sample]) -> Batch:
         return Batch(inputs_from_samples(samples, self.spec), self.targets(samples), tuple(s.key for s in samples))

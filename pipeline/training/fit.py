@@ -123,8 +123,7 @@ def train_sft(cfg: Config, *, tracking: bool = True, callbacks: Sequence[L.Callb
     torch.manual_seed(cfg.train.seed)  # the initial weights (a resumed run overwrites them)
     module = PlannerModule(to_dict(cfg))
     datamodule = SFTDataModule(cfg)
-    curve = LossCurve(out / LOSS_CURVE, [n for n in ("dlm", "sap", "field") if getattr(cfg.loss, f"use_{n}")]
-                      + ["total"])
+    curve = LossCurve(out / LOSS_CURVE, module.loss_terms)
     own: list[L.Callback] = [curve, StepCheckpoints(out, cfg.train.checkpoint_every), RunRecord(data)]
     logger = None
     if tracking:

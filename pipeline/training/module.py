@@ -27,7 +27,7 @@ from pipeline.training.checkpoint import config_from_dict
 from pipeline.training.schedule import warmup_cosine
 
 # loss-curve / metric name -> key in the objective's output
-LOSS_TERMS = {"total": "loss", "dlm": "dlm", "sap": "sap", "field": "field"}
+LOSS_TERMS = {"total": "loss", "dlm": "dlm", "sap": "sap", "field": "field", "route_aux": "route_aux"}
 _ACCURACIES = ("dlm_acc", "sap_acc")
 _ONE_SHOT = ("token_acc", "ade_m", "fde_m", "expert_clamped")
 _STREAMS = {"train": 0, "dropout": 1, "val": 2}
@@ -48,7 +48,9 @@ class PlannerModule(L.LightningModule):
         self.objective = SupervisedObjective(self.model.tokenizer, self.cfg.loss)
         loss = self.cfg.loss
         enabled = {"total": True, "dlm": loss.use_dlm, "sap": loss.use_sap, "field": loss.use_field,
-                   "dlm_acc": loss.use_dlm, "sap_acc": loss.use_sap}
+                   "route_aux": self.model.route_aux is not None, "dlm_acc": loss.use_dlm, "sap_acc": loss.use_sap}
+        # the loss curve's columns: the enabled terms, the total last
+        self.loss_terms = [n for n in LOSS_TERMS if enabled[n] and n != "total"] + ["total"]
         names = [n for n in (*LOSS_TERMS, *_ACCURACIES) if enabled[n]] + list(_ONE_SHOT)
         self.val_means = nn.ModuleDict({n: MeanMetric() for n in names})
 
