@@ -87,7 +87,7 @@ loss:
   r_dac: 1.0
   eps_safe: 0.5
   field_margin: 0.0
-  lambda_route_aux: 1.0
+  lambda_route_aux: 0.1
 train:
   max_steps: 300
   batch_size: 16

@@ -131,7 +131,9 @@ class LossConfig:
     # About the ego's half-width (the Pacifica's 1.15 m; NGSIM's vehicles 1.04 m at the median) makes the cost
     # grow with how far the ego's side overhangs the edge rather than its centre.
     field_margin: float = 0.0
-    lambda_route_aux: float = 1.0  # weight of the auxiliary route loss where model.route_aux_points > 0
+    # weight of the auxiliary route loss where model.route_aux_points > 0 (on NGSIM at 2,500 steps, 1.0 let the
+    # term outweigh the others and cost 1.5 PDMS against 0.1)
+    lambda_route_aux: float = 0.1
 
 
 @dataclass

@@ -350,7 +350,7 @@ class SupervisedObjective:
         rows = torch.arange(b, device=clean.device).repeat(len(blocks))
         logits = model.action_logits(cache, torch.cat(blocks), rows).split(b)
 
-        loss = logits[0].new_zeros(()) + cfg.lambda_route_aux * out.get("route_aux", 0.0)
+        loss = logits[0].new_zeros(())
         if cfg.use_dlm or cfg.use_field:
             dlm_logits = logits[0]
             if cfg.use_dlm:
@@ -367,5 +367,7 @@ class SupervisedObjective:
             out["sap"] = token_cross_entropy(logits[-1], clean)
             out["sap_acc"] = token_accuracy(logits[-1], clean)
             loss = loss + cfg.lambda_sap * out["sap"]
+        if "route_aux" in out:
+            loss = loss + cfg.lambda_route_aux * out["route_aux"]
         out["loss"] = loss
         return out

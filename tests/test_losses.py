@@ -348,17 +348,22 @@ def test_supervised_loss_combines_the_switched_terms():
 def test_supervised_loss_trains_the_planner():
     cfg = LossConfig()
     planner, tok, inputs, targets = make_batch(cfg, n=2)
-    objective = SupervisedObjective(tok, cfg)
+    first, last = fit(SupervisedObjective(tok, cfg), planner, inputs, targets, steps=25, term="loss")
+    assert last < 0.6 * first
+
+
+def fit(objective, planner, inputs, targets, steps: int, term: str) -> tuple[float, float]:
+    """Adam steps on one batch -> the objective's `term` at the first and the last step."""
     opt = torch.optim.Adam(planner.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
-    first = None
-    for _ in range(25):
+    values = []
+    for _ in range(steps):
         out = objective(planner, inputs, targets, g)
         opt.zero_grad()
         out["loss"].backward()
         opt.step()
-        first = first if first is not None else float(out["loss"].detach())
-    assert float(out["loss"].detach()) < 0.6 * first
+        values.append(float(out[term].detach()))
+    return values[0], values[-1]
 
 
 # --- the auxiliary route head (training only) --------------------------------------------------------------
@@ -429,14 +434,5 @@ def test_route_aux_term_joins_the_objective():
 def test_route_aux_head_learns_the_route():
     cfg = LossConfig(use_sap=False, use_field=False)
     planner, tok, inputs, targets = aux_batch(cfg)
-    objective = SupervisedObjective(tok, cfg)
-    opt = torch.optim.Adam(planner.parameters(), lr=3e-3)
-    g = torch.Generator().manual_seed(0)
-    first = None
-    for _ in range(40):
-        out = objective(planner, inputs, targets, g)
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-        first = first if first is not None else float(out["route_aux"].detach())
-    assert float(out["route_aux"].detach()) < 0.2 * first
+    first, last = fit(SupervisedObjective(tok, cfg), planner, inputs, targets, steps=40, term="route_aux")
+    assert last < 0.2 * first
