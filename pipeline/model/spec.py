@@ -87,11 +87,9 @@ def resolve_spec(cfg: ModelConfig) -> ModelSpec:
     if spec.coordinate_frequencies < 0:
         raise ValueError(f"model.coordinate_frequencies: expected >= 0 (0 = plain embedding and head), "
                          f"got {spec.coordinate_frequencies}")
-    if spec.route_points < 0:
-        raise ValueError(f"model.route_points: expected >= 0 (0 = no route tokens), got {spec.route_points}")
-    if spec.route_aux_points < 0:
-        raise ValueError(f"model.route_aux_points: expected >= 0 (0 = no auxiliary route head), "
-                         f"got {spec.route_aux_points}")
+    for name, zero in (("route_points", "no route tokens"), ("route_aux_points", "no auxiliary route head")):
+        if values[name] < 0:
+            raise ValueError(f"model.{name}: expected >= 0 (0 = {zero}), got {values[name]}")
     if not 0.0 <= spec.dropout < 1.0:
         raise ValueError(f"model.dropout: expected a probability in [0, 1), got {spec.dropout}")
     for d_name, h_name in (("d_model", "n_heads"), ("vit_d_model", "vit_heads")):

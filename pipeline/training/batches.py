@@ -48,7 +48,8 @@ class Skip:
 
 class BatchCollator:
     """Samples -> Batch: the prompt inputs and the supervised targets (tokens, the DAC cost field when the
-    field loss is on, the route points for the auxiliary route head when the model has one). Runs in the loader workers, where the per-sample rasterisation is spread out."""
+    field loss is on, the route points for the auxiliary route head when the model has one). Runs in the loader
+    workers, where the per-sample rasterisation is spread out."""
 
     def __init__(self, cfg: Config):
         self.spec = resolve_spec(cfg.model)
