@@ -22,7 +22,7 @@ stages:
     deps:
       - ${data.out}
       - pipeline/pdms
-      - pipeline/baselines.py
+      - pipeline/evaluation
       - stages/baselines.py
     params:
       - pdms
@@ -38,13 +38,11 @@ stages:
     deps:
       - ${eval.checkpoint}
       - ${data.out}
-      - pipeline/baselines.py
-      - pipeline/bootstrap.py
+      - pipeline/evaluation
       - pipeline/decode
       - pipeline/model
       - pipeline/pdms
       - pipeline/tokens.py
-      - pipeline/viz.py
       - stages/evaluate.py
     params:
       - decode

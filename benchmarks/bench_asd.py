@@ -24,13 +24,15 @@ import torch
 
 from bench_planning import timed_ms
 from data_prep import shards
-from pipeline.bootstrap import ClusterBootstrap
+from pipeline.evaluation.bootstrap import ClusterBootstrap
 from pipeline.decode.asd import carry_plan, lite_frames, lite_plan, previous_frames
-from pipeline.decode.evaluation import METRICS, CandidateScoring, decode_config
+from pipeline.evaluation.baselines import METRICS
+from pipeline.evaluation.scoring import CandidateScoring
+from pipeline.config import decode_config
 from pipeline.decode.plan import plan, plan_cached
 from pipeline.io import atomic_write_json
 from pipeline.model.inputs import inputs_from_samples
-from pipeline.training.checkpoint import load_planner
+from pipeline.model.checkpoint import load_planner
 
 OUT = Path(__file__).resolve().parent.parent / "outputs" / "benchmarks" / "asd.json"
 BATCH = 16

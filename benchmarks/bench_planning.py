@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from pipeline.config import load_config
-from pipeline.decode.evaluation import decode_config
+from pipeline.config import decode_config
 from pipeline.decode.goals import propose_goals
 from pipeline.decode.plan import plan_cached
 from pipeline.decode.policy import Sampling

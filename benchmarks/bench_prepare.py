@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from data_prep import shards, sources
-from data_prep.errors import SkipReport
+from data_prep.skips import SkipReport
 from pipeline.config import load_config, to_dict
 
 REPO = Path(__file__).resolve().parent.parent

@@ -45,7 +45,8 @@ from data_prep.builder import FUTURE_FRAMES, HISTORY_FRAMES, GlobalScene, Track,
 from data_prep.commonroad_windows import WindowFile, traffic_windows
 from data_prep.commonroad_xml import OBSTACLE_TYPE_MAP, VEHICLE_TYPES, XmlObstacle, XmlScenario, XmlTraffic, \
     read_scenario, read_traffic
-from data_prep.errors import DataError, SkipReport
+from data_prep.skips import SkipReport
+from pipeline.errors import DataError
 from data_prep.geometry import wrap_angle
 from data_prep.lanelets import MapExtent, lanelet_map, map_extent
 from pipeline.config import CommonRoadConfig, Config

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 
 # Max-speed sign ids: Germany (StVO 274) and the USA (MUTCD R2-1), as CommonRoad 2020a writes them.
 MAX_SPEED_SIGN_IDS = frozenset({"274", "R2-1"})

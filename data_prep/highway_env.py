@@ -35,9 +35,10 @@ import numpy as np
 import shapely
 
 from data_prep.builder import GlobalScene, Track, build_sample
-from data_prep.errors import SkipReport
+from data_prep.skips import SkipReport
 from data_prep.highway_map import MIRROR, road_map
-from pipeline.config import Config, ConfigError, HighwayEnvConfig
+from pipeline.config import Config, HighwayEnvConfig
+from pipeline.errors import ConfigError
 from pipeline.scene import DRIVABLE_POLYGON_TYPES, EgoParams, MapData, Sample
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")

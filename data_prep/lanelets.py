@@ -38,7 +38,7 @@ import shapely
 
 from data_prep.builder import map_polygons
 from data_prep.commonroad_xml import XmlLanelet, XmlScenario
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.scene import Lane, MapData, MapPolygon
 
 CROSSING_AREA_M2 = 1.0

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from data_prep.navsim_logs import CAMERAS, Frame
 from pipeline.config import RenderConfig
 

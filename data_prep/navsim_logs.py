@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.scene import AGENT_TYPES, MOVING_AGENT_TYPES
 
 # NAVSIM's SceneFilter for navtrain / navtest: 4 history frames (current = the last), 10 future, stride 1.

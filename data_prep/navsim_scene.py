@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from data_prep.geometry import points_to_local, poses_to_local, rotate, wrap_angle
 from data_prep.navsim_cameras import load_cameras
 from data_prep.navsim_logs import CURRENT, FRAME_DT, Frame

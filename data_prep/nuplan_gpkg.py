@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 
 _ENVELOPE_BYTES = {0: 0, 1: 32, 2: 48, 3: 48, 4: 64}
 

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from data_prep.nuplan_gpkg import FeatureTable, connect, read_attribute, read_features, srs_epsg
 from data_prep.nuplan_utm import lonlat_to_utm, utm_zone_of_epsg
 

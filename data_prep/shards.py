@@ -41,7 +41,7 @@ import numpy as np
 import webdataset as wds
 from PIL import Image
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.io import atomic_write_json
 from pipeline.scene import AGENT_FRAMES, FUTURE_STEPS, HISTORY_STEPS, Agents, Lane, MapData, MapPolygon, Sample
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-from pipeline.config import ConfigError
+from pipeline.errors import ConfigError
 
 _REGISTRY: dict[str, str] = {
     "highway_env": "data_prep.highway_env",

@@ -6,12 +6,14 @@ of the wrong type raises ConfigError naming the key, the file and what was expec
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+
+from pipeline.errors import ConfigError
 
 DEFAULT_PARAMS = Path(__file__).resolve().parent.parent / "params.yaml"
 
@@ -272,10 +274,6 @@ class Config:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
 
-class ConfigError(ValueError):
-    pass
-
-
 def _merge(base: DictConfig, other: Any, origin: str) -> DictConfig:
     try:
         return OmegaConf.merge(base, other)
@@ -316,3 +314,21 @@ def flat_params(cfg: Config | dict, prefix: str = "") -> dict[str, Any]:
         else:
             out[name] = v
     return out
+
+
+def decode_config(base: DecodeConfig, **changes) -> DecodeConfig:
+    """A copy of a decode config (a dataclass or a read-only OmegaConf node) with some fields changed."""
+    values = OmegaConf.to_container(base) if OmegaConf.is_config(base) else asdict(base)
+    return DecodeConfig(**{**values, **changes})
+
+
+def config_from_dict(values: dict, source: str = "config") -> Config:
+    """A plain dict (as `to_dict` writes it) -> the validated, read-only Config; `source` names it in errors."""
+    try:
+        cfg = OmegaConf.merge(OmegaConf.structured(Config), values)
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None) or "?"
+        raise ValueError(f"{source}: config setting '{key}' does not fit the current schema: "
+                         f"{str(e).splitlines()[0]}") from None
+    OmegaConf.set_readonly(cfg, True)
+    return cfg  # type: ignore[return-value]

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from scipy import ndimage
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.config import LossConfig
 from pipeline.model.inputs import POSITION_SCALE, PlannerInputs, route_features
 from pipeline.model.planner import Planner

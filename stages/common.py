@@ -6,7 +6,8 @@ import sys
 from contextlib import contextmanager
 from typing import Iterator
 
-from pipeline.config import Config, ConfigError, load_config
+from pipeline.config import Config, load_config
+from pipeline.errors import ConfigError
 
 
 @contextmanager

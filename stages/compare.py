@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from pipeline.compare import baselines_agree, compare, read_scenes
+from pipeline.evaluation.compare import baselines_agree, compare, read_scenes
 from pipeline.io import atomic_write_json
 from stages.common import exit_on
 

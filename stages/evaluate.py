@@ -17,8 +17,8 @@ from tqdm import tqdm
 
 from data_prep import shards
 from pipeline.config import Config
-from pipeline.decode.evaluation import resolve_device
-from pipeline.decode.report import Report, first_samples, run_report, sweeps_to_run
+from pipeline.devices import resolve_device
+from pipeline.evaluation.report import Report, first_samples, run_report, sweeps_to_run
 from stages.common import exit_on, parse_args
 
 
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
         sweeps_to_run(cfg.eval)
         samples = first_samples(lambda: shards.read_samples(cfg.data.out, "test"), int(cfg.eval.stride))
         device = resolve_device(cfg.eval.device)
-    from pipeline.training.checkpoint import load_planner
+    from pipeline.model.checkpoint import load_planner
 
     planner, _ = load_planner(cfg.eval.checkpoint, map_location=device)
     planner = planner.to(device).eval()

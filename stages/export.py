@@ -41,11 +41,11 @@ def main(argv: list[str] | None = None) -> None:
         samples = list(itertools.islice(shards.read_samples(cfg.data.out, "test"), cfg.export.check_scenes))
         if not samples:
             raise ValueError(f"{cfg.data.out}: the test split has no samples to check the export on")
-    from pipeline.decode.evaluation import decode_config
+    from pipeline.config import decode_config
     from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
     from pipeline.io import atomic_write_json
     from pipeline.model.inputs import inputs_from_samples
-    from pipeline.training.checkpoint import load_planner
+    from pipeline.model.checkpoint import load_planner
 
     with exit_on((ValueError, FileNotFoundError), 2):
         planner, _ = load_planner(cfg.export.checkpoint, map_location="cpu")

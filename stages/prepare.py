@@ -20,8 +20,10 @@ from typing import Any, Iterator
 from tqdm import tqdm
 
 from data_prep import shards, sources
-from data_prep.errors import DataError, SkipReport
-from pipeline.config import Config, ConfigError, to_dict
+from data_prep.skips import SkipReport
+from pipeline.errors import DataError
+from pipeline.config import Config, to_dict
+from pipeline.errors import ConfigError
 from stages.common import exit_on, parse_args
 
 

@@ -15,8 +15,8 @@ import time
 
 import torch
 
-from data_prep.errors import DataError
-from pipeline.decode.evaluation import resolve_device
+from pipeline.errors import DataError
+from pipeline.devices import resolve_device
 from pipeline.rl.train import check_settings, train, trainer_threads
 from stages.common import exit_on, parse_args
 

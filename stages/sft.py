@@ -10,8 +10,8 @@ data's content hash to MLflow.
 
 from __future__ import annotations
 
-from data_prep.errors import DataError
-from pipeline.config import ConfigError
+from pipeline.errors import DataError
+from pipeline.errors import ConfigError
 from pipeline.training.fit import train_sft
 from stages.common import exit_on, parse_args
 

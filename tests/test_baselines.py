@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from data_prep.shards import DatasetWriter, encode_sample
-from pipeline.baselines import BASELINE_LABELS, BASELINES, baseline_plans, evaluate_baselines, markdown_table
+from pipeline.evaluation.baselines import BASELINE_LABELS, BASELINES, baseline_plans, evaluate_baselines, markdown_table
 from pipeline.config import PDMSConfig, load_config
 from pipeline.pdms import Scorer
 from pipeline.pdms.synthetic import ObjectSpec, straight_road

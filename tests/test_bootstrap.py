@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pipeline.bootstrap import cluster_bootstrap_mean
+from pipeline.evaluation.bootstrap import cluster_bootstrap_mean
 
 
 def test_constant_values_give_a_point_interval():

@@ -12,7 +12,8 @@ import shapely
 
 from data_prep import commonroad as cr
 from data_prep.commonroad_xml import read_scenario, traffic_signature
-from data_prep.errors import DataError, SkipReport
+from data_prep.skips import SkipReport
+from pipeline.errors import DataError
 from data_prep.lanelets import lanelet_map
 from pipeline.config import load_config
 from pipeline.scene import DRIVABLE_POLYGON_TYPES

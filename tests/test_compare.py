@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.baselines import METRICS
-from pipeline.compare import baselines_agree, compare, read_scenes
+from pipeline.evaluation.baselines import METRICS
+from pipeline.evaluation.compare import baselines_agree, compare, read_scenes
 from stages import compare as compare_cli
 
 METHODS = ("human", "constant_velocity", "pdm_closed", "draft", "autoedit")

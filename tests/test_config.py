@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 from omegaconf import OmegaConf
 
-from pipeline.config import Config, ConfigError, DEFAULT_PARAMS, flat_params, load_config
+from pipeline.config import Config, DEFAULT_PARAMS, flat_params, load_config
+from pipeline.errors import ConfigError
 
 
 def test_override_merges_with_type_conversion():

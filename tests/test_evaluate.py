@@ -10,18 +10,18 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pipeline.compare import read_scenes
+from pipeline.evaluation.compare import read_scenes
 from pipeline.config import Config, DecodeConfig, EvalConfig, ModelConfig, TokenConfig
-from pipeline.decode.evaluation import (
-    BASELINES, METRICS, _TopScenes, evaluate, sweep_draft_edit, sweep_goals, table,
-)
-from pipeline.decode.report import SWEEP_FILES, first_samples, run_report
+from pipeline.evaluation.evaluate import _TopScenes, evaluate, table
+from pipeline.evaluation.baselines import BASELINES, METRICS
+from pipeline.evaluation.sweeps import sweep_draft_edit, sweep_goals
+from pipeline.evaluation.report import SWEEP_FILES, first_samples, run_report
 from pipeline.model.planner import Planner
 from pipeline.model.spec import resolve_spec
 from pipeline.pdms import Scorer, constant_velocity_trajectory
 from pipeline.pdms.synthetic import ObjectSpec, busy_road, straight_road
 from pipeline.tokens import TrajectoryTokenizer
-from pipeline.viz import bev, box_corners, view_extent
+from pipeline.evaluation.figures import bev, box_corners, view_extent
 
 SMALL_MODEL = ModelConfig(
     size="custom", d_model=32, n_layers=2, n_heads=4, ffn_hidden=64, action_ffn_hidden=16, vit_d_model=16,
@@ -216,7 +216,7 @@ def test_stage_evaluates_a_checkpoint_on_test_shards_and_logs_to_mlflow(tmp_path
 @pytest.mark.slow
 def test_scoring_over_worker_processes_equals_in_process():
     from pipeline.config import PDMSConfig
-    from pipeline.decode.evaluation import CandidateScoring
+    from pipeline.evaluation.scoring import CandidateScoring
 
     samples = scenes(3)
     candidates = np.stack([np.stack([constant_velocity_trajectory(s) * f for f in (0.5, 1.0)]) for s in samples])

@@ -6,7 +6,7 @@ import pytest
 import shapely
 import torch
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.config import LossConfig, ModelConfig, TokenConfig
 from pipeline.losses import (
     DrivableRasterizer, SupervisedObjective, TargetBuilder, route_aux_loss, arc_lengths, dac_cost_field, eroded_drivable,

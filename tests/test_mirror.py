@@ -12,10 +12,12 @@ import torch
 
 from data_prep import shards
 from data_prep.cameras import CameraFrame, render_cameras
-from pipeline.config import ConfigError, RenderConfig, load_config
+from pipeline.config import RenderConfig, load_config
+from pipeline.errors import ConfigError
 from pipeline.pdms.synthetic import busy_road
 from pipeline.scene import COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT, Lane, MapData, MapPolygon
-from pipeline.training import TrainBatches, train_sft
+from pipeline.training.batches import TrainBatches
+from pipeline.training.fit import train_sft
 from pipeline.training.mirror import mirror_sample, mirror_some, symmetric_rig
 from test_training import PER_SHARD, SMALL, TEST, TRAIN, make_sample  # noqa: F401 (tests/ is on sys.path)
 

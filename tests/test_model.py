@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.config import ModelConfig, TokenConfig, load_config
 from pipeline.model.backbone import attention_mask
 from pipeline.model.inputs import (

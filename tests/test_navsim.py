@@ -16,7 +16,8 @@ import pytest
 import shapely
 
 from data_prep import navsim, shards
-from data_prep.errors import DataError, SkipReport
+from data_prep.skips import SkipReport
+from pipeline.errors import DataError
 from data_prep.navsim_logs import CAMERAS, load_log, parse_frame, quaternion_yaw
 from data_prep.navsim_scene import ego_footprint, ego_history
 from data_prep.nuplan_gpkg import gpkg_wkb

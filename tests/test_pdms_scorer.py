@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.config import PDMSConfig
 from pipeline.pdms import SCORE_KEYS, Scorer, constant_velocity_trajectory, pdm_closed_trajectory, score, score_many
 from pipeline.pdms import constants as C

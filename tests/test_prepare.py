@@ -21,8 +21,10 @@ import pytest
 from test_shards import _flip_byte, assert_same, random_sample
 
 from data_prep import shards, sources
-from data_prep.errors import DataError, SkipReport
-from pipeline.config import ConfigError, load_config, to_dict
+from data_prep.skips import SkipReport
+from pipeline.errors import DataError
+from pipeline.config import load_config, to_dict
+from pipeline.errors import ConfigError
 from stages.prepare import main, prepare
 
 REPO = Path(__file__).resolve().parent.parent

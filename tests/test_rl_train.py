@@ -18,7 +18,7 @@ from pipeline.rl import train as rl_train
 from pipeline.rl.ray_runtime import connect, isolated_ray_env
 from pipeline.rl.rollout import sample_rollouts, transition_log_probs
 from pipeline.tokens import GOAL_POSITIONS
-from pipeline.training.checkpoint import load_planner, read_checkpoint
+from pipeline.model.checkpoint import load_planner, read_checkpoint
 from test_rl_objective import one_thread, tiny_config, tiny_planner  # noqa: F401 (tests/ is on sys.path)
 
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # actors unpickle ToyRewards' scorer

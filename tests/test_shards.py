@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 from data_prep import shards
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from data_prep.stream import sample_pipeline, shard_urls, training_stream
 from pipeline.scene import AGENT_FRAMES, AGENT_TYPES, POLYGON_TYPES, Agents, Lane, MapData, MapPolygon, Sample
 

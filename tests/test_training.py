@@ -13,13 +13,18 @@ import pytest
 import torch
 
 from data_prep import shards
-from pipeline.config import ConfigError, load_config, to_dict
+from pipeline.config import load_config, to_dict
+from pipeline.errors import ConfigError
 from pipeline.model.inputs import inputs_from_samples
 from pipeline.scene import Agents, MapData, MapPolygon, Sample
 from pipeline.tokens import ACTION_TOKENS
-from pipeline.training import SFTDataModule, TrainBatches, load_planner, train_sft
+from pipeline.training.batches import TrainBatches
+from pipeline.training.datamodule import SFTDataModule
+from pipeline.training.fit import train_sft
+from pipeline.model.checkpoint import load_planner
 from pipeline.training.batches import DropSkips, unbatched
-from pipeline.training.checkpoint import read_checkpoint, run_info
+from pipeline.training.checkpoint import run_info
+from pipeline.model.checkpoint import read_checkpoint
 from pipeline.training.schedule import warmup_cosine
 
 # A planner and token grid far below `tiny`, so that a few steps take well under a second.

@@ -1,5 +1,5 @@
 """Decision - draft - reflect decoding (paper §4): goal proposal by top-k + NMS, masked drafting, AutoEdit,
-the batched loop with its recorded rollout, and the PDMS evaluation of the decoded plans."""
+and the batched loop with its recorded rollout. The algorithm only: evaluating plans is pipeline.evaluation's job."""
 
 from pipeline.decode.goals import Goals, nms, propose_goals
 from pipeline.decode.plan import Plans, plan, plan_cached

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from pipeline.config import DecodeConfig
-from pipeline.decode.evaluation import decode_config
+from pipeline.config import decode_config
 from pipeline.decode.plan import plan
 from pipeline.model.inputs import PlannerInputs
 from pipeline.model.planner import GoalPasses, Planner

@@ -15,7 +15,7 @@ import numpy as np
 import shapely
 import torch
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.model.spec import N_CAMERAS, N_FRAMES, ModelSpec
 from pipeline.scene import EGO_HISTORY_FIELDS, HISTORY_STEPS, PLAN_DT, Sample
 

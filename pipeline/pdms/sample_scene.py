@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from pipeline.pdms import constants as C
 from pipeline.pdms.areas import MapAreas
 from pipeline.pdms.geometry import ego_footprint

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from pipeline.config import Config, DecodeConfig
-from pipeline.decode.evaluation import decode_config
+from pipeline.config import decode_config
 from pipeline.decode.plan import Plans, plan
 from pipeline.decode.policy import policy_log_probs
 from pipeline.decode.steps import Rollout, replay_log_probs

@@ -49,7 +49,8 @@ from tqdm import tqdm
 from data_prep import shards
 from data_prep.stream import endless_samples
 from pipeline.config import Config, flat_params, to_dict
-from pipeline.decode.evaluation import evaluate, resolve_device
+from pipeline.evaluation.evaluate import evaluate
+from pipeline.devices import resolve_device
 from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.model.planner import Planner
 from pipeline.rl.objective import (
@@ -57,7 +58,8 @@ from pipeline.rl.objective import (
 )
 from pipeline.rl.rollout import Rollouts, sample_rollouts, transition_log_probs
 from pipeline.scene import Sample
-from pipeline.training.checkpoint import load_planner, read_checkpoint, resume_checkpoint
+from pipeline.training.checkpoint import resume_checkpoint
+from pipeline.model.checkpoint import load_planner, read_checkpoint
 
 RL_STATE = "rl_state"
 CHECKPOINT = "last.ckpt"

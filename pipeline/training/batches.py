@@ -19,7 +19,8 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from data_prep.shards import MANIFEST, join_location, read_manifest
 from data_prep.stream import endless_samples, training_stream
-from pipeline.config import Config, ConfigError
+from pipeline.config import Config
+from pipeline.errors import ConfigError
 from pipeline.losses import SupervisedTargets, TargetBuilder
 from pipeline.model.inputs import PlannerInputs, inputs_from_samples
 from pipeline.model.spec import resolve_spec

@@ -13,10 +13,11 @@ import lightning.pytorch as L
 import torch
 from torch.utils.data import DataLoader
 
-from data_prep.errors import DataError
+from pipeline.errors import DataError
 from data_prep.shards import MANIFEST, join_location
 from data_prep.stream import shard_urls
-from pipeline.config import Config, ConfigError
+from pipeline.config import Config
+from pipeline.errors import ConfigError
 from pipeline.training.batches import Batch, DropSkips, SplitBatches, TrainBatches, unbatched
 
 

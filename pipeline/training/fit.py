@@ -19,10 +19,12 @@ import torch
 from lightning.pytorch.utilities import rank_zero_warn
 
 from data_prep.shards import read_manifest
-from pipeline.config import Config, ConfigError, TrainConfig, flat_params, to_dict
+from pipeline.config import Config, TrainConfig, flat_params, to_dict
+from pipeline.errors import ConfigError
 from pipeline.io import atomic_write_json
 from pipeline.training.callbacks import LossCurve, RunRecord, StepCheckpoints
-from pipeline.training.checkpoint import RUN_INFO, checkpoint_config, read_checkpoint, resume_checkpoint
+from pipeline.training.checkpoint import RUN_INFO, resume_checkpoint
+from pipeline.model.checkpoint import checkpoint_config, read_checkpoint
 from pipeline.training.datamodule import SFTDataModule
 from pipeline.training.module import PlannerModule
 

@@ -23,7 +23,7 @@ from pipeline.losses import SupervisedObjective
 from pipeline.model.planner import build_planner
 from pipeline.tokens import ACTION_TOKENS
 from pipeline.training.batches import Batch
-from pipeline.training.checkpoint import config_from_dict
+from pipeline.config import config_from_dict
 from pipeline.training.schedule import warmup_cosine
 
 # loss-curve / metric name -> key in the objective's output

@@ -1,6 +1,5 @@
 """PDMS evaluation of decoded plans on a split: the planner's draft, its post-AutoEdit plan and best-of-N, next to
-the reference baselines (the human log, constant velocity, PDM-Closed) scored the same way on the same samples;
-and the inference-budget sweeps of the paper's Figures 6-7.
+the reference baselines (the human log, constant velocity, PDM-Closed) scored the same way on the same samples.
 
 Per scene, one PDM-scorer call scores every candidate (the baselines, the N_g drafts and the N_g final plans),
 so the scene's PDM-Closed rollout is computed once. Single-trajectory rows use goal 0 (the most confident goal
@@ -11,21 +10,21 @@ like the paper's tables.
 from __future__ import annotations
 
 import itertools
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
-from pipeline.baselines import BASELINE_LABELS, BASELINES, METRICS, baseline_plans, markdown_table, summarise
-from pipeline.bootstrap import ClusterBootstrap
-from pipeline.config import Config, DecodeConfig, PDMSConfig
+from pipeline.config import Config, DecodeConfig, decode_config
 from pipeline.decode.plan import Plans, plan_cached
+from pipeline.evaluation.baselines import BASELINE_LABELS, BASELINES, METRICS, markdown_table, summarise
+from pipeline.evaluation.bootstrap import ClusterBootstrap
+from pipeline.evaluation.figures import FigureScene
+from pipeline.evaluation.scoring import CandidateScoring
 from pipeline.model.inputs import inputs_from_samples
 from pipeline.model.kv import PromptCache
 from pipeline.model.planner import Planner
-from pipeline.pdms import Scorer, ScoringPool
 from pipeline.scene import Sample
 
 SWEEPS = ("none", "draft_edit", "goals", "all")
@@ -37,22 +36,10 @@ def method_labels(label: str, best_of: int) -> dict[str, str]:
             f"best_of_{best_of}": f"{label} + AutoEdit, best-of-{best_of} (oracle)"}
 
 
-def decode_config(base: DecodeConfig, **changes) -> DecodeConfig:
-    """A copy of a decode config (a dataclass or a read-only OmegaConf node) with some fields changed."""
-    values = OmegaConf.to_container(base) if OmegaConf.is_config(base) else asdict(base)
-    return DecodeConfig(**{**values, **changes})
-
-
 def batched(items: Iterable[Sample], size: int) -> Iterator[list[Sample]]:
     it = iter(items)
     while chunk := list(itertools.islice(it, size)):
         yield chunk
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 class ScenePlanner:
@@ -76,59 +63,7 @@ class ScenePlanner:
         return self.planner.tokenizer.to_poses(tokens).double().cpu().numpy()
 
 
-def _score_with_baselines(scorer: Scorer, items: list[tuple[Sample, np.ndarray]]) -> list[dict[str, np.ndarray]]:
-    """Per item, the BASELINES' plans then the item's candidates, in one scorer call (a ScoringPool function)."""
-    return scorer.score_batch([(s, np.concatenate([baseline_plans(s, scorer), c])) for s, c in items])
-
-
-def _score_only(scorer: Scorer, items: list[tuple[Sample, np.ndarray]]) -> list[dict[str, np.ndarray]]:
-    return scorer.score_batch(items)
-
-
-class CandidateScoring:
-    """PDMS of per-scene candidates, in this process or over pdms.processes worker processes."""
-
-    def __init__(self, cfg: PDMSConfig):
-        processes = int(cfg.processes)
-        self._pool = ScoringPool(processes, cfg) if processes > 1 else None
-        self._scorer = Scorer(cfg)
-
-    def score(self, samples: Sequence[Sample], candidates: np.ndarray, baselines: bool = False
-              ) -> dict[str, np.ndarray]:
-        """candidates (B, C, 8, 3) -> metric -> (B, C), or (B, 3 + C) with the BASELINES' plans first."""
-        fn = _score_with_baselines if baselines else _score_only
-        items = list(zip(samples, candidates))
-        if self._pool is None:
-            results = fn(self._scorer, items)
-        else:
-            results = self._pool.map_chunks(fn, [(replace(s, cameras=None), c) for s, c in items], 1)
-        return {m: np.stack([r[m] for r in results]) for m in METRICS}
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.close()
-
-    def __enter__(self) -> "CandidateScoring":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
 # --- the main evaluation -----------------------------------------------------------------------------------
-
-
-@dataclass
-class FigureScene:
-    """What a qualitative figure draws for one scene (cameras dropped)."""
-
-    sample: Sample
-    goals_xy: np.ndarray  # (G, 2)
-    valid: np.ndarray  # (G,) bool
-    drafts: np.ndarray  # (G, 8, 3)
-    finals: np.ndarray  # (G, 8, 3)
-    pdms_draft: np.ndarray  # (G,)
-    pdms_final: np.ndarray  # (G,)
 
 
 class _TopScenes:
@@ -198,7 +133,7 @@ class Evaluation:
                                                           self.edited_tokens)]
 
 
-def _pick(scores: dict[str, np.ndarray], i: int, j: int) -> dict[str, float]:
+def pick(scores: dict[str, np.ndarray], i: int, j: int) -> dict[str, float]:
     return {m: float(scores[m][i, j]) for m in METRICS}
 
 
@@ -208,7 +143,7 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
     ev, g = cfg.eval, int(cfg.eval.best_of)
     if g < 1:
         raise ValueError(f"eval.best_of: expected >= 1, got {g}")
-    _check_eval_settings(cfg)
+    check_eval_settings(cfg)
     decode = decode_config(cfg.decode, n_goals=g)
     runner = ScenePlanner(planner, int(ev.seed), bool(decode.greedy))
     result = Evaluation(best_of=g)
@@ -225,9 +160,9 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
             for i, sample in enumerate(batch):
                 pdms_draft, pdms_final = scores["pdms"][i, nb:nb + g], scores["pdms"][i, nb + g:]
                 best = nb + g + int(np.argmax(np.where(valid[i], pdms_final, -np.inf)))
-                result.rows.append({**{name: _pick(scores, i, j) for j, name in enumerate(BASELINES)},
-                                    "draft": _pick(scores, i, nb), "autoedit": _pick(scores, i, nb + g),
-                                    f"best_of_{g}": _pick(scores, i, best)})
+                result.rows.append({**{name: pick(scores, i, j) for j, name in enumerate(BASELINES)},
+                                    "draft": pick(scores, i, nb), "autoedit": pick(scores, i, nb + g),
+                                    f"best_of_{g}": pick(scores, i, best)})
                 group = sample.ego_cluster
                 result.keys.append(sample.key)
                 result.groups.append(group)
@@ -248,7 +183,7 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
     return result
 
 
-def _check_eval_settings(cfg: Config) -> None:
+def check_eval_settings(cfg: Config) -> None:
     if cfg.eval.bootstrap_resamples < 0:
         raise ValueError(f"eval.bootstrap_resamples: expected >= 0 (0 = no intervals), got "
                          f"{cfg.eval.bootstrap_resamples}")
@@ -277,74 +212,3 @@ def table(summary: dict, label: str, best_of: int) -> str:
         lines.append(f"| {labels[m]} | " + " | ".join(f"{c['mean']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}]"
                                                     for c in cells) + " |")
     return text + "\n".join(lines) + "\n"
-
-
-# --- sweeps (paper Figures 6-7) ----------------------------------------------------------------------------
-
-
-def _mean_rows(sums: dict[tuple, dict[str, float]], counts: dict[tuple, int], keys: tuple[str, ...]) -> list[dict]:
-    """Per sweep point: its settings, the mean of each value (x100 for the PDMS metrics), the scene count."""
-    return [{**dict(zip(keys, k)), **{m: (100.0 if m in METRICS else 1.0) * v / counts[k]
-                                      for m, v in sums[k].items()}, "samples": counts[k]} for k in sorted(sums)]
-
-
-def _accumulate(sums: dict, counts: dict, key: tuple, values: dict[str, float]) -> None:
-    acc = sums.setdefault(key, dict.fromkeys(values, 0.0))
-    for m, v in values.items():
-        acc[m] += float(v)
-    counts[key] = counts.get(key, 0) + 1
-
-
-def sweep_draft_edit(planner: Planner, samples: Iterable[Sample], cfg: Config, max_steps: int) -> list[dict]:
-    """Single-trajectory PDMS for S_draft = 1 ... max_steps and K = 0 ... max_steps AutoEdit rounds. One decode
-    per S_draft with K = max_steps serves every K: the rollout records the state after each round.
-    `edited_tokens`: the mean count of positions where the plan after K rounds differs from its draft."""
-    if max_steps < 1:
-        raise ValueError(f"eval.sweep_steps: expected >= 1, got {max_steps}")
-    _check_eval_settings(cfg)
-    runner = ScenePlanner(planner, int(cfg.eval.seed), bool(cfg.decode.greedy))
-    sums, counts = {}, {}
-    grid = [(s, k) for s in range(1, max_steps + 1) for k in range(max_steps + 1)]
-    with CandidateScoring(cfg.pdms) as scoring:
-        for batch in batched(samples, int(cfg.eval.batch_size)):
-            cache = runner.encode(batch)
-            states = []
-            for s in range(1, max_steps + 1):
-                plans = runner.plan(cache, decode_config(cfg.decode, n_goals=1, s_draft=s, k_edit=max_steps))
-                states.append(plans.rollout.states[:, s:])  # (B, K + 1, 16): after drafting, after each round
-            states = torch.stack(states, dim=1)  # (B, S_draft values, K + 1, 16)
-            edited = (states != states[:, :, :1]).sum(-1).flatten(1).cpu()  # (B, len(grid)) vs each one's draft
-            scores = scoring.score(batch, runner.poses(states.flatten(1, 2)))
-            for i in range(len(batch)):
-                for c, key in enumerate(grid):
-                    _accumulate(sums, counts, key, {**_pick(scores, i, c), "edited_tokens": float(edited[i, c])})
-    return _mean_rows(sums, counts, ("s_draft", "k_edit"))
-
-
-def sweep_goals(planner: Planner, samples: Iterable[Sample], cfg: Config, radii: Sequence[float],
-                max_goals: int) -> list[dict]:
-    """Best-of-N PDMS (oracle over the final plans) for N = 1 ... max_goals and each NMS radius. Goals come
-    most confident first, so the best of the first N of a max_goals decode is the best-of-N decode (exactly so
-    when greedy: greedy NMS keeps in confidence order). `goals_valid`: the mean count of NMS survivors."""
-    if max_goals < 1 or not radii:
-        raise ValueError(f"sweep_goals: expected max_goals >= 1 and radii, got {max_goals}, {list(radii)}")
-    _check_eval_settings(cfg)
-    runner = ScenePlanner(planner, int(cfg.eval.seed), bool(cfg.decode.greedy))
-    sums, counts = {}, {}
-    with CandidateScoring(cfg.pdms) as scoring:
-        for batch in batched(samples, int(cfg.eval.batch_size)):
-            cache = runner.encode(batch)
-            finals, valids = [], []
-            for r in radii:
-                plans = runner.plan(cache, decode_config(cfg.decode, n_goals=max_goals, nms_radius_m=float(r)))
-                finals.append(plans.final_tokens[:, :, 0])
-                valids.append(plans.goals.valid.cpu().numpy())
-            scores = scoring.score(batch, runner.poses(torch.cat(finals, dim=1)))  # (B, len(radii) * max_goals)
-            for i in range(len(batch)):
-                for j, r in enumerate(radii):
-                    pdms = np.where(valids[j][i], scores["pdms"][i, j * max_goals:(j + 1) * max_goals], -np.inf)
-                    for n in range(1, max_goals + 1):
-                        best = j * max_goals + int(np.argmax(pdms[:n]))
-                        _accumulate(sums, counts, (float(r), n),
-                                    {**_pick(scores, i, best), "goals_valid": float(valids[j][i, :n].sum())})
-    return _mean_rows(sums, counts, ("nms_radius_m", "n_goals"))

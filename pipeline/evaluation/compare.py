@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.baselines import BASELINES, METRICS
-from pipeline.bootstrap import ClusterBootstrap, Interval
+from pipeline.evaluation.baselines import BASELINES, METRICS
+from pipeline.evaluation.bootstrap import ClusterBootstrap, Interval
 
 SCENES = "scenes.csv"  # the per-scene file the evaluate stage writes into eval.out (pipeline.decode.report)
 

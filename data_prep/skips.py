@@ -1,7 +1,6 @@
-"""Bad-input handling shared by every source: errors that name the file and the field, and the skip policy.
-
-A source raises DataError for anything malformed. `SkipReport.handle` either re-raises it
-(`data.on_error=raise`) or counts it by reason (`skip`), so the manifest can say what was dropped and why.
+"""The skip policy for bad input: a source raises pipeline.errors.DataError for anything malformed, and
+`SkipReport.handle` either re-raises it (`data.on_error=raise`) or counts it by reason (`skip`), so the manifest can
+say what was dropped and why.
 """
 
 from __future__ import annotations
@@ -9,15 +8,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-
-class DataError(ValueError):
-    def __init__(self, file: str, field: str, expected: str, reason: str | None = None):
-        self.file, self.field, self.expected = str(file), field, expected
-        self.reason = reason or field
-        super().__init__(f"{self.file}: field '{field}': expected {expected}")
-
-    def __reduce__(self):  # survive pickling across process pools and DataLoader workers
-        return (DataError, (self.file, self.field, self.expected, self.reason))
+from pipeline.errors import DataError
 
 
 @dataclass

@@ -21,11 +21,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
-from pipeline import viz
-from pipeline.compare import SCENES
 from pipeline.config import Config
 from pipeline.decode.draft import DRAFT_POSITIONS
-from pipeline.decode.evaluation import SWEEPS, evaluate, sweep_draft_edit, sweep_goals, table
+from pipeline.evaluation import figures as viz
+from pipeline.evaluation.compare import SCENES
+from pipeline.evaluation.evaluate import SWEEPS, evaluate, table
+from pipeline.evaluation.sweeps import sweep_draft_edit, sweep_goals
 from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.model.planner import Planner
 from pipeline.scene import Sample

@@ -8,6 +8,7 @@ x), metres. Matplotlib's object API only (no pyplot state), so figures render he
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -15,7 +16,6 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
-from pipeline.decode.evaluation import FigureScene
 from pipeline.io import atomic_write_bytes
 from pipeline.scene import AGENT_TYPES, DRIVABLE_POLYGON_TYPES, LANE_POLYGON_TYPES, MOVING_AGENT_TYPES, Sample
 
@@ -23,6 +23,19 @@ GOAL_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf"
 _DRIVABLE, _LANE_EDGE, _CENTRELINE = "#d9d9d9", "#bdbdbd", "#f7f7f7"
 _VEHICLE, _VRU, _STATIC, _EGO = "#4a6fa5", "#e6a23c", "#8c8c8c", "#c0392b"
 _TRAIL_FRAMES = np.arange(0, 41, 5)  # agents' centres every 0.5 s over the 4 s horizon
+
+
+@dataclass
+class FigureScene:
+    """What a qualitative figure draws for one scene (cameras dropped)."""
+
+    sample: Sample
+    goals_xy: np.ndarray  # (G, 2)
+    valid: np.ndarray  # (G,) bool
+    drafts: np.ndarray  # (G, 8, 3)
+    finals: np.ndarray  # (G, 8, 3)
+    pdms_draft: np.ndarray  # (G,)
+    pdms_final: np.ndarray  # (G,)
 
 
 def bev(xy: np.ndarray) -> np.ndarray:
