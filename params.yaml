@@ -55,26 +55,26 @@ tokens:
   resolution: 0.25
 model:
   size: tiny
-  d_model: 0
-  n_layers: 0
-  n_heads: 0
-  ffn_hidden: 0
-  action_ffn_hidden: 0
-  vit_d_model: 0
-  vit_layers: 0
-  vit_heads: 0
-  vit_ffn_hidden: 0
-  patch_size: 0
-  camera_pool: 0
-  dropout: 0.0
-  image_height: 64
-  image_width: 128
-  instruction_tokens: 16
-  coordinate_frequencies: 32
-  coordinate_peak: true
-  route_points: 0
-  route_spacing: 5.0
-  route_aux_points: 0
+  d_model: null
+  n_layers: null
+  n_heads: null
+  ffn_hidden: null
+  action_ffn_hidden: null
+  vit_d_model: null
+  vit_layers: null
+  vit_heads: null
+  vit_ffn_hidden: null
+  patch_size: null
+  camera_pool: null
+  dropout: null
+  image_height: null
+  image_width: null
+  instruction_tokens: null
+  coordinate_frequencies: null
+  coordinate_peak: null
+  route_points: null
+  route_spacing: null
+  route_aux_points: null
 loss:
   use_dlm: true
   use_sap: true
@@ -119,11 +119,13 @@ baselines:
   out: outputs/baselines
   max_samples: 0
 decode:
+  schedule: draft_edit
   n_goals: 1
   top_k: 256
   nms_radius_m: 1.2
   s_draft: 3
   k_edit: 2
+  lite_k_edit: 1
   edit_threshold: 0.9
   temperature: 1.0
   greedy: true

@@ -13,6 +13,7 @@ wall time of one scene's frame (prompt encoding included), one torch thread, aft
 
 from __future__ import annotations
 
+import dataclasses
 import argparse
 import itertools
 import os
@@ -28,7 +29,6 @@ from pipeline.evaluation.bootstrap import ClusterBootstrap
 from pipeline.decode.asd import carry_plan, lite_frames, lite_plan, previous_frames
 from pipeline.evaluation.baselines import METRICS
 from pipeline.evaluation.scoring import CandidateScoring
-from pipeline.config import decode_config
 from pipeline.decode.plan import plan, plan_cached
 from pipeline.io import atomic_write_json
 from pipeline.model.inputs import inputs_from_samples
@@ -48,7 +48,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     planner, cfg = load_planner(args.checkpoint)
-    decode = decode_config(cfg.decode, n_goals=1, greedy=True)
+    decode = dataclasses.replace(cfg.decode, n_goals=1, greedy=True)
     samples = list(itertools.islice(shards.read_samples(args.data, "test"), args.max_scenes or None))
     previous = previous_frames(samples)
     lite = lite_frames(previous)
@@ -102,7 +102,7 @@ def main() -> None:
 
     report = {
         "checkpoint": args.checkpoint, "data": args.data, "frames": len(samples), "lite_frames": int(on_lite.sum()),
-        "k_edit_lite": args.k_edit, "decode": {"s_draft": int(decode.s_draft), "k_edit": int(decode.k_edit)},
+        "k_edit_lite": args.k_edit, "decode": {"s_draft": decode.s_draft, "k_edit": decode.k_edit},
         "all_frames": summary(all_boot, np.ones(len(samples), bool)), "lite_frames_only": summary(lite_boot, on_lite),
         "latency_ms_median": {"full_step": float(np.median(full_ms)), "lite_step": float(np.median(lite_ms))},
         "machine": {"cpu": platform.machine(), "cores": os.cpu_count(), "load_average_1m": os.getloadavg()[0],

@@ -15,6 +15,7 @@ outputs/benchmarks/planning.json
 
 from __future__ import annotations
 
+import dataclasses
 import argparse
 import os
 import platform
@@ -26,7 +27,6 @@ import numpy as np
 import torch
 
 from pipeline.config import load_config
-from pipeline.config import decode_config
 from pipeline.decode.goals import propose_goals
 from pipeline.decode.plan import plan_cached
 from pipeline.decode.policy import Sampling
@@ -56,7 +56,7 @@ def measure(planner, inputs, cfg, frames: int, warmup: int) -> dict:
     with torch.no_grad():
         cache = planner.encode_prompt(inputs)
         for n_goals in (1, 6):
-            decode = decode_config(cfg.decode, n_goals=n_goals, greedy=True)
+            decode = dataclasses.replace(cfg.decode, n_goals=n_goals, greedy=True)
             rows = torch.zeros(n_goals, dtype=torch.long)
             tokens = torch.full((n_goals, ACTION_TOKENS), planner.tokenizer.mask_id)
 
@@ -65,8 +65,8 @@ def measure(planner, inputs, cfg, frames: int, warmup: int) -> dict:
                 planner.tokenizer.to_poses(plans.final_tokens)
 
             def goals() -> None:
-                propose_goals(planner.goal_log_posterior(cache), planner.tokenizer, n_goals, int(decode.top_k),
-                              float(decode.nms_radius_m), Sampling())
+                propose_goals(planner.goal_log_posterior(cache), planner.tokenizer, n_goals, decode.top_k,
+                              decode.nms_radius_m, Sampling())
 
             total = timed_ms(frame, frames, warmup)
             out[f"n_goals_{n_goals}"] = {
@@ -76,7 +76,7 @@ def measure(planner, inputs, cfg, frames: int, warmup: int) -> dict:
                 "goals_ms_median": float(np.median(timed_ms(goals, frames, warmup))),
                 "action_step_ms_median": float(np.median(timed_ms(
                     lambda: planner.action_logits(cache, tokens, rows), frames, warmup))),
-                "action_steps": int(decode.s_draft) + int(decode.k_edit),
+                "action_steps": decode.s_draft + decode.k_edit,
             }
     return out
 
@@ -111,8 +111,8 @@ def main() -> None:
         "model": cfg.model.size,
         "parameters": sum(p.numel() for p in planner.parameters()),
         "prompt_tokens": planner.spec.prompt_length,
-        "decode": {"s_draft": int(cfg.decode.s_draft), "k_edit": int(cfg.decode.k_edit),
-                   "top_k": int(cfg.decode.top_k), "nms_radius_m": float(cfg.decode.nms_radius_m)},
+        "decode": {"s_draft": cfg.decode.s_draft, "k_edit": cfg.decode.k_edit,
+                   "top_k": cfg.decode.top_k, "nms_radius_m": cfg.decode.nms_radius_m},
         "frames_timed": args.frames,
         "machine": {"cpu": platform.machine(), "cores": os.cpu_count(), "load_average_1m": os.getloadavg()[0],
                     "torch": torch.__version__},

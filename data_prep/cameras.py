@@ -116,18 +116,17 @@ class Rig:
 
     @staticmethod
     def from_config(cfg: RenderConfig) -> "Rig":
-        _check_config(cfg)
-        s = int(cfg.supersample)
+        s = cfg.supersample
         return Rig(
-            width=int(cfg.width) * s,
-            height=int(cfg.height) * s,
+            width=cfg.width * s,
+            height=cfg.height * s,
             supersample=s,
-            focal=float(int(cfg.width) * s / 2.0 / np.tan(np.radians(cfg.fov_deg) / 2.0)),
+            focal=float(cfg.width * s / 2.0 / np.tan(np.radians(cfg.fov_deg) / 2.0)),
             yaws=tuple(float(np.radians(y)) for y in cfg.camera_yaws_deg),
-            mount_x=float(cfg.camera_x_m),
-            mount_z=float(cfg.camera_height_m),
+            mount_x=cfg.camera_x_m,
+            mount_z=cfg.camera_height_m,
             pitch=float(np.radians(cfg.camera_pitch_deg)),
-            max_distance=float(cfg.max_distance_m),
+            max_distance=cfg.max_distance_m,
         )
 
     def cameras_at(self, ego_pose: np.ndarray) -> list[Camera]:
@@ -320,22 +319,6 @@ def _draw_boxes(draw: ImageDraw.ImageDraw, cam: Camera, boxes: np.ndarray, types
 def _pil(points: np.ndarray) -> list[float]:
     """Image coordinates -> Pillow's, which put integer coordinates at pixel centres."""
     return (points - 0.5).ravel().tolist()
-
-
-def _check_config(cfg: RenderConfig) -> None:
-    problems = []
-    if cfg.width < 1 or cfg.height < 1:
-        problems.append(f"width/height: expected positive pixels, got {cfg.width}x{cfg.height}")
-    if not 0.0 < cfg.fov_deg < 180.0:
-        problems.append(f"fov_deg: expected (0, 180), got {cfg.fov_deg}")
-    if cfg.supersample < 1:
-        problems.append(f"supersample: expected >= 1, got {cfg.supersample}")
-    if not -90.0 < cfg.camera_pitch_deg < 90.0:
-        problems.append(f"camera_pitch_deg: expected (-90, 90), got {cfg.camera_pitch_deg}")
-    if cfg.camera_height_m <= 0.0 or cfg.max_distance_m <= 0.0:
-        problems.append("camera_height_m and max_distance_m: expected > 0")
-    if problems:
-        raise ValueError("data.render: " + "; ".join(problems))
 
 
 def _checked_boxes(frame: CameraFrame) -> tuple[np.ndarray, np.ndarray]:

@@ -339,17 +339,7 @@ def _check(hcfg: HighwayEnvConfig) -> None:
             raise ConfigError(f"data.highway_env.envs: '{env_id}' is not a registered environment ({e})") from None
         if not entry.startswith("highway_env."):
             raise ConfigError(f"data.highway_env.envs: '{env_id}' is not a highway-env environment ({entry})")
-    if hcfg.episodes_per_env < 1:
-        raise ConfigError(f"data.highway_env.episodes_per_env: expected >= 1, got {hcfg.episodes_per_env}")
-    if not 0 <= hcfg.test_episodes_per_env <= hcfg.episodes_per_env:
-        raise ConfigError(
-            f"data.highway_env.test_episodes_per_env: expected 0..episodes_per_env ({hcfg.episodes_per_env}), "
-            f"got {hcfg.test_episodes_per_env}"
-        )
     min_seconds = (HISTORY_FRAMES + AGENT_HORIZON_FRAMES) * DT
     if hcfg.episode_seconds <= min_seconds:
         raise ConfigError(f"data.highway_env.episode_seconds: expected > {min_seconds:.1f} (1.5 s history + 5 s "
                           f"agent horizon), got {hcfg.episode_seconds}")
-    for key in ("stride_s", "map_step_m", "max_lane_length_m", "map_margin_m"):
-        if getattr(hcfg, key) <= 0:
-            raise ConfigError(f"data.highway_env.{key}: expected > 0, got {getattr(hcfg, key)}")

@@ -8,18 +8,18 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
+from pipeline.config import OnError
 from pipeline.errors import DataError
 
 
 @dataclass
 class SkipReport:
-    on_error: str = "skip"  # skip | raise
+    on_error: OnError = OnError.skip
     counts: Counter = field(default_factory=Counter)
     examples: dict[str, str] = field(default_factory=dict)  # first message per reason
 
     def __post_init__(self) -> None:
-        if self.on_error not in ("skip", "raise"):
-            raise ValueError(f"data.on_error: expected 'skip' or 'raise', got '{self.on_error}'")
+        self.on_error = OnError(self.on_error)
 
     def handle(self, err: DataError) -> None:
         """Raise (on_error=raise) or record the error and let the caller drop the sample or file."""

@@ -1,24 +1,67 @@
-"""Typed schema for params.yaml (OmegaConf structured configs) and loading with dotlist overrides.
+"""The settings: the schema of params.yaml as frozen dataclasses, and loading them.
 
-`load_config(["train.max_steps=10"])` = schema defaults <- params.yaml <- overrides. An unknown key or a value
-of the wrong type raises ConfigError naming the key, the file and what was expected.
+    cfg = load_config(["configs/ngsim_route.yaml", "train.max_steps=10"])
+    cfg.train.max_steps                      # 10, an int; cfg is immutable (dataclasses.replace makes variants)
+
+Schema defaults <- params.yaml <- recipe files (YAML, in the order given) <- `key=value` overrides, merged by
+OmegaConf: an unknown key, a value of the wrong type or a choice outside its Enum raises ConfigError naming the
+key and where it came from. The merge then becomes plain frozen dataclass objects (OmegaConf.to_object): each
+section checks its own values in __post_init__, and the rules that tie sections together are Config's.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+import dataclasses
+import enum
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional, get_type_hints
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from pipeline.errors import ConfigError
+from pipeline.model.spec import PRESETS, ModelSpec
+from pipeline.scene import FUTURE_STEPS
 
 DEFAULT_PARAMS = Path(__file__).resolve().parent.parent / "params.yaml"
+RECIPE_SUFFIXES = (".yaml", ".yml")
+# Action tokens masked at the start of a draft: x and y of every waypoint but the last, the goal (pipeline.tokens).
+DRAFT_POSITIONS = 2 * FUTURE_STEPS - 2
 
 
-@dataclass
+def _require(ok: bool, key: str, expected: str, got: Any) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: expected {expected}, got {got!r}")
+
+
+def _choice(obj: Any, name: str, choices: type[enum.Enum], key: str) -> None:
+    """A choice field given as its name (a dataclass built in code rather than by the loader) becomes its Enum."""
+    value = getattr(obj, name)
+    if not isinstance(value, choices):
+        try:
+            object.__setattr__(obj, name, choices(value))
+        except ValueError:
+            raise ConfigError(f"{key}: expected one of {[c.value for c in choices]}, got {value!r}") from None
+
+
+def _choices(name: str, values: tuple[str, ...]) -> type[enum.StrEnum]:
+    """A StrEnum whose members are named as their values (OmegaConf matches a setting by member name; a member
+    compares and formats as its value)."""
+    return enum.StrEnum(name, {v: v for v in values}, module=__name__)
+
+
+OnError = _choices("OnError", ("skip", "raise"))
+ModelSize = _choices("ModelSize", (*PRESETS, "custom"))
+Schedule = _choices("Schedule", ("draft_edit", "asd"))
+Sweep = _choices("Sweep", ("none", "draft_edit", "goals", "all"))
+Baseline = _choices("Baseline", ("goal", "group"))
+
+
+# --- data ---------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
 class HighwayEnvConfig:
     envs: list[str] = field(default_factory=lambda: ["highway-v0", "merge-v0", "roundabout-v0", "intersection-v0"])
     episodes_per_env: int = 8
@@ -30,20 +73,38 @@ class HighwayEnvConfig:
     max_lane_length_m: float = 50.0  # longer highway-env lanes are cut into map lanes of at most this length
     map_margin_m: float = 100.0  # the map keeps the roads within this distance of the recorded traffic
 
+    def __post_init__(self) -> None:
+        _require(len(self.envs) > 0, "data.highway_env.envs", "at least one environment id", self.envs)
+        _require(self.episodes_per_env >= 1, "data.highway_env.episodes_per_env", ">= 1", self.episodes_per_env)
+        _require(0 <= self.test_episodes_per_env <= self.episodes_per_env, "data.highway_env.test_episodes_per_env",
+                 f"0 ... episodes_per_env ({self.episodes_per_env})", self.test_episodes_per_env)
+        for key in ("stride_s", "map_step_m", "max_lane_length_m", "map_margin_m"):
+            _require(getattr(self, key) > 0, f"data.highway_env.{key}", "> 0", getattr(self, key))
 
-@dataclass
+
+@dataclass(frozen=True)
 class CommonRoadConfig:
     min_track_s: float = 5.5  # history 1.5 s + expert 4 s
     stride_s: float = 0.5
     smoothing_window: int = 9  # Savitzky-Golay window (10 Hz samples) applied to NGSIM positions
     smoothing_order: int = 2
-    derivative_window: int = 21  # wider window for velocity, acceleration and heading (9 leaves p99 |a| ~6 m/s2)
+    derivative_window: int = 21  # wider window for velocity, acceleration and heading (docs/data.md)
     test_locations: list[str] = field(default_factory=lambda: ["USA_Peach"])  # split by location prefix
     test_window_fraction: float = 0.2  # plus this share of each other location's traffic windows
     radius_m: float = 100.0  # agents and map objects kept within this distance of the ego (NAVSIM: 100 m)
 
+    def __post_init__(self) -> None:
+        for key in ("min_track_s", "stride_s", "radius_m"):
+            _require(getattr(self, key) > 0, f"data.commonroad.{key}", "> 0", getattr(self, key))
+        for key in ("smoothing_window", "derivative_window"):
+            value = getattr(self, key)
+            _require(value > self.smoothing_order and value % 2 == 1, f"data.commonroad.{key}",
+                     f"an odd window longer than smoothing_order ({self.smoothing_order})", value)
+        _require(0.0 <= self.test_window_fraction <= 1.0, "data.commonroad.test_window_fraction", "a fraction in [0, 1]",
+                 self.test_window_fraction)
 
-@dataclass
+
+@dataclass(frozen=True)
 class RenderConfig:
     enabled: bool = True
     width: int = 128
@@ -56,14 +117,23 @@ class RenderConfig:
     max_distance_m: float = 80.0
     supersample: int = 2  # drawn at this multiple of the resolution, then box-filtered (anti-aliasing)
 
+    def __post_init__(self) -> None:
+        for key in ("width", "height", "supersample", "camera_height_m", "max_distance_m"):
+            _require(getattr(self, key) > 0, f"data.render.{key}", "> 0", getattr(self, key))
+        _require(0 < self.fov_deg < 180, "data.render.fov_deg", "a field of view in (0, 180) degrees", self.fov_deg)
+        _require(len(self.camera_yaws_deg) > 0, "data.render.camera_yaws_deg", "at least one camera",
+                 self.camera_yaws_deg)
+        _require(-90 < self.camera_pitch_deg < 90, "data.render.camera_pitch_deg", "a tilt in (-90, 90) degrees",
+                 self.camera_pitch_deg)
 
-@dataclass
+
+@dataclass(frozen=True)
 class DataConfig:
-    source: str = "highway_env"  # highway_env | commonroad | navsim
+    source: str = "highway_env"  # a name registered in data_prep.sources: highway_env | commonroad | navsim | ...
     root: str = ""  # input folder for commonroad / navsim
     out: str = "data/shards"
     max_files: int = 0  # 0 = all
-    on_error: str = "skip"  # skip | raise
+    on_error: OnError = OnError.skip
     samples_per_shard: int = 64  # several shards per split even for the default data: workers and ranks split by shard
     processes: int = 0  # worker processes for prepare; 0 = one per available CPU core, 1 = in-process
     navsim_split: str = "mini"  # OpenScene split folder(s) under navsim_logs/, comma-separated ("trainval,test")
@@ -73,51 +143,79 @@ class DataConfig:
     commonroad: CommonRoadConfig = field(default_factory=CommonRoadConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
 
+    def __post_init__(self) -> None:
+        _choice(self, "on_error", OnError, "data.on_error")
+        _require(self.max_files >= 0, "data.max_files", ">= 0 (0 = all)", self.max_files)
+        _require(self.samples_per_shard >= 1, "data.samples_per_shard", "a positive count", self.samples_per_shard)
+        _require(self.processes >= 0, "data.processes", "0 (one per CPU core) or a positive count", self.processes)
+        _require(0.0 <= self.navsim_test_fraction <= 1.0, "data.navsim_test_fraction", "a fraction in [0, 1]",
+                 self.navsim_test_fraction)
 
-@dataclass
+
+# --- model and training ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
 class TokenConfig:
-    # Ego frame at t0, 4 s horizon. Measured expert endpoints: NGSIM x <= 72 m, |y| <= 20 m (Lankershim turns);
-    # highway-env x <= 97 m (highway), |y| <= 28.6 m (intersection turns); NGSIM's top speed, 29 m/s, is 116 m.
-    # SAP's beta up to 1.3 and alpha up to 8 deg move those further out; x < 0 only for a stopped ego's jitter.
+    """The token grid in the ego frame at t0, 4 s horizon; its extent is sized to the sources' expert endpoints
+    (docs/model.md). Each axis's range must be a whole number of bins."""
+
     x_min: float = -6.0
     x_max: float = 130.0
     y_min: float = -32.0
     y_max: float = 32.0
-    resolution: float = 0.25  # metres per bin, both axes; each range must be a whole number of bins
+    resolution: float = 0.25  # metres per bin, both axes
+
+    def __post_init__(self) -> None:
+        _require(self.resolution > 0, "tokens.resolution", "a positive bin size in metres", self.resolution)
+        for axis in ("x", "y"):
+            lo, hi = getattr(self, f"{axis}_min"), getattr(self, f"{axis}_max")
+            _require(hi > lo, f"tokens.{axis}_max", f"> tokens.{axis}_min ({lo})", hi)
+            n = round((hi - lo) / self.resolution)
+            _require(abs(n * self.resolution - (hi - lo)) <= 1e-6 * max(1.0, hi - lo), f"tokens.{axis}_min/{axis}_max",
+                     f"a range that is a whole number of bins of {self.resolution} m", [lo, hi])
+
+    @property
+    def n_x(self) -> int:
+        return round((self.x_max - self.x_min) / self.resolution)
+
+    @property
+    def n_y(self) -> int:
+        return round((self.y_max - self.y_min) / self.resolution)
 
 
-@dataclass
-class ModelConfig:
-    size: str = "tiny"  # tiny | paper | custom (custom uses the fields below as given)
-    d_model: int = 0  # 0 = from the size preset
-    n_layers: int = 0
-    n_heads: int = 0
-    ffn_hidden: int = 0  # full FFN of prompt tokens
-    action_ffn_hidden: int = 0  # compact action-expert FFN of the 16 action tokens (paper: 4096 -> 1024)
-    vit_d_model: int = 0
-    vit_layers: int = 0
-    vit_heads: int = 0
-    vit_ffn_hidden: int = 0
-    patch_size: int = 0
-    camera_pool: int = 0  # average-pool ViT patch tokens k x k before the backbone (fewer prompt tokens)
-    dropout: float = 0.0
-    image_height: int = 64  # camera images the ViT takes; must match the shards' cameras (data.render)
-    image_width: int = 128
-    instruction_tokens: int = 16  # instruction words kept (padded / truncated to this many)
-    # Fourier features of each bin centre in the action embedding and head (pipeline.model.coordinates); 0 = off
-    coordinate_frequencies: int = 32
-    coordinate_peak: bool = True  # a regressed Gaussian peak over each axis's bins in the head; false = off
-    # Route tokens in the prompt (0 = off, the paper's camera-only prompt): this many points along the sample's route
-    # centreline (map.route, which NAVSIM and PDM-Closed also use), route_spacing metres apart from the ego onward.
-    route_points: int = 0
-    route_spacing: float = 5.0
-    # A training-only auxiliary head (pipeline.model.route_aux): this many route centreline points, route_spacing
-    # metres apart, regressed from the prompt embeddings (cameras, instruction, ego; no route tokens), so that the
-    # camera encoder learns the lane geometry the route tokens would give. 0 = off (the paper); plans never read it.
-    route_aux_points: int = 0
+def _model_config_fields() -> list[tuple[str, Any, Any]]:
+    """model.size, then one Optional override per ModelSpec field (None: the preset's value)."""
+    hints = get_type_hints(ModelSpec)
+    return [("size", ModelSize, field(default=ModelSize.tiny)),
+            *((f.name, Optional[hints[f.name]], field(default=None)) for f in dataclasses.fields(ModelSpec))]
 
 
-@dataclass
+def _model_config_post_init(self) -> None:
+    _choice(self, "size", ModelSize, "model.size")
+    self.spec()  # every combination of preset and overrides is resolved and checked at load time
+
+
+def _model_spec(self) -> ModelSpec:
+    """The preset named by `size` with the fields this section sets; `custom` takes every field from here."""
+    overrides = {f.name: getattr(self, f.name) for f in dataclasses.fields(ModelSpec) if getattr(self, f.name) is not None}
+    if self.size == ModelSize.custom:
+        missing = [f.name for f in dataclasses.fields(ModelSpec) if f.name not in overrides]
+        if missing:
+            raise ConfigError(f"model.size=custom: expected every model field set, got none for {', '.join(missing)}")
+        return ModelSpec(**overrides)
+    return dataclasses.replace(PRESETS[self.size.value], **overrides)
+
+
+ModelConfig = dataclasses.make_dataclass(
+    "ModelConfig", _model_config_fields(), frozen=True,
+    namespace={"__post_init__": _model_config_post_init, "spec": _model_spec,
+               "__doc__": "model.size (a preset of pipeline.model.spec.PRESETS, or custom) and an optional "
+                          "override of each ModelSpec field (None: the preset's value)."})
+ModelConfig.__module__ = __name__  # where pickle looks for it (make_dataclass cannot say so in Python 3.11)
+
+
+@dataclass(frozen=True)
 class LossConfig:
     use_dlm: bool = True
     use_sap: bool = True
@@ -129,20 +227,26 @@ class LossConfig:
     alpha_max_deg: float = 8.0
     r_dac: float = 1.0  # cost per metre outside the drivable area
     eps_safe: float = 0.5  # metres of tolerance band
-    # Metres the drivable area is eroded by before eq. 11 (0 = the paper's field on the plan's centre points).
-    # About the ego's half-width (the Pacifica's 1.15 m; NGSIM's vehicles 1.04 m at the median) makes the cost
-    # grow with how far the ego's side overhangs the edge rather than its centre.
+    # Metres the drivable area is eroded by before eq. 11 (0 = the paper's field on the plan's centre points);
+    # about the ego's half-width charges the overhang of its side rather than its centre (docs/model.md).
     field_margin: float = 0.0
-    # weight of the auxiliary route loss where model.route_aux_points > 0 (on NGSIM at 2,500 steps, 1.0 let the
-    # term outweigh the others and cost 1.5 PDMS against 0.1)
-    lambda_route_aux: float = 0.1
+    lambda_route_aux: float = 0.1  # weight of the auxiliary route loss where model.route_aux_points > 0
+
+    def __post_init__(self) -> None:
+        _require(self.use_dlm or self.use_sap or self.use_field, "loss.use_dlm/use_sap/use_field",
+                 "at least one term switched on", [self.use_dlm, self.use_sap, self.use_field])
+        _require(0 < self.beta_min <= self.beta_max, "loss.beta_min/beta_max", "0 < beta_min <= beta_max",
+                 [self.beta_min, self.beta_max])
+        for key in ("alpha_max_deg", "lambda_sap", "lambda_field", "r_dac", "eps_safe", "field_margin",
+                    "lambda_route_aux"):
+            _require(getattr(self, key) >= 0, f"loss.{key}", ">= 0", getattr(self, key))
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     max_steps: int = 300  # optimizer steps (the default data/shards run takes a few minutes on a 2-core CPU)
     batch_size: int = 16  # samples per step and per device
-    lr: float = 1.0e-3  # AdamW peak learning rate (the tiny model with coordinate features: 1e-3 beat 3e-4 on NGSIM)
+    lr: float = 1.0e-3  # AdamW peak learning rate
     weight_decay: float = 0.01  # on weight matrices and embeddings, not on biases and norms
     warmup_steps: int = 20  # linear warmup, then cosine decay to min_lr_ratio * lr at max_steps
     min_lr_ratio: float = 0.1
@@ -157,8 +261,8 @@ class TrainConfig:
     val_every: int = 0  # steps between validations on the test split during training; 0 = only at the end
     val_batches: int = 0  # batches per validation during training; 0 = the whole test split (the end: always whole)
     num_workers: int = 1  # DataLoader worker processes per device (each needs its own train shard); 0 = in-process
-    # torch intra-op CPU threads of the training process (0 = torch's default, one per core). 1 suits a small CPU,
-    # where the loader workers take the other cores (on 2 busy cores, 2 threads made tiny's steps 4x slower).
+    # torch intra-op CPU threads of the training process (0 = torch's default, one per core); 1 suits a small CPU,
+    # where the loader workers take the other cores.
     torch_threads: int = 1
     shuffle_buffer: int = 512
     mirror_prob: float = 0.0  # each train sample reflected left-right with this probability (pipeline.training.mirror)
@@ -166,32 +270,68 @@ class TrainConfig:
     out: str = "outputs/sft"
     resume: str = ""  # checkpoint path, or "last" to continue out/last.ckpt
 
+    def __post_init__(self) -> None:
+        for key in ("max_steps", "batch_size", "lr", "log_every", "num_nodes"):
+            _require(getattr(self, key) > 0, f"train.{key}", "a positive value", getattr(self, key))
+        for key in ("warmup_steps", "checkpoint_every", "val_every", "val_batches", "num_workers", "torch_threads",
+                    "weight_decay", "gradient_clip_val", "shuffle_buffer"):
+            _require(getattr(self, key) >= 0, f"train.{key}", ">= 0", getattr(self, key))
+        _require(0.0 <= self.min_lr_ratio <= 1.0, "train.min_lr_ratio", "a fraction in [0, 1]", self.min_lr_ratio)
+        _require(0.0 <= self.mirror_prob <= 1.0, "train.mirror_prob", "a probability in [0, 1]", self.mirror_prob)
 
-@dataclass
+
+# --- scoring, decoding, evaluation ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
 class PDMSConfig:
     processes: int = 1  # parallel processes when scoring many scenes
     scene_cache_size: int = 64  # scenes (with their PDM-Closed rollout) a Scorer keeps for repeated calls
 
+    def __post_init__(self) -> None:
+        _require(self.processes >= 1, "pdms.processes", ">= 1", self.processes)
+        _require(self.scene_cache_size >= 1, "pdms.scene_cache_size", ">= 1", self.scene_cache_size)
 
-@dataclass
+
+@dataclass(frozen=True)
 class BaselinesConfig:
     out: str = "outputs/baselines"
     max_samples: int = 0  # 0 = the whole test split
 
+    def __post_init__(self) -> None:
+        _require(self.max_samples >= 0, "baselines.max_samples", ">= 0 (0 = all)", self.max_samples)
 
-@dataclass
+
+@dataclass(frozen=True)
 class DecodeConfig:
+    # draft_edit: every frame decision - draft - reflect; asd: each ego's frames alternate full frames and lite
+    # frames that carry the previous plan (pipeline.decode.schedules)
+    schedule: Schedule = Schedule.draft_edit
     n_goals: int = 1  # goals kept after NMS (1: the single-trajectory mode, the most confident goal)
     top_k: int = 256  # candidate pool: the top_k most probable goal cells (0.25 m bins: 256 cover ~16 m^2)
     nms_radius_m: float = 1.2  # a candidate closer than this to a kept goal is suppressed
     s_draft: int = 3  # parallel drafting steps (1 ... 14)
     k_edit: int = 2  # AutoEdit rounds
+    lite_k_edit: int = 1  # AutoEdit rounds of an ASD lite frame (after its one goal-drafting step)
     edit_threshold: float = 0.9  # commit replacements at non-goal positions whose current token has p < this
     temperature: float = 1.0  # of the sampling policy (goals, drafting, AutoEdit) when greedy is off
     greedy: bool = True  # False: sample every step from softmax(logits / temperature)
 
+    def __post_init__(self) -> None:
+        _choice(self, "schedule", Schedule, "decode.schedule")
+        _require(self.n_goals >= 1, "decode.n_goals", ">= 1", self.n_goals)
+        _require(self.top_k >= self.n_goals, "decode.top_k", f">= decode.n_goals ({self.n_goals})", self.top_k)
+        _require(self.nms_radius_m >= 0, "decode.nms_radius_m", ">= 0 metres", self.nms_radius_m)
+        _require(1 <= self.s_draft <= DRAFT_POSITIONS, "decode.s_draft", f"1 ... {DRAFT_POSITIONS} drafting steps",
+                 self.s_draft)
+        _require(self.k_edit >= 0, "decode.k_edit", ">= 0 AutoEdit rounds", self.k_edit)
+        _require(self.lite_k_edit >= 0, "decode.lite_k_edit", ">= 0 AutoEdit rounds", self.lite_k_edit)
+        _require(0.0 <= self.edit_threshold <= 1.0, "decode.edit_threshold", "a probability in [0, 1]",
+                 self.edit_threshold)
+        _require(self.temperature > 0, "decode.temperature", "> 0", self.temperature)
 
-@dataclass
+
+@dataclass(frozen=True)
 class EvalConfig:
     checkpoint: str = "outputs/sft/last.ckpt"
     out: str = "outputs/evaluate"
@@ -204,13 +344,36 @@ class EvalConfig:
     seed: int = 0  # of the sampling generator when decode.greedy is off, and of the bootstrap
     bootstrap_resamples: int = 2000  # resamples of the PDMS-difference intervals (over egos); 0 = none
     device: str = "auto"  # auto (cuda when available) | cpu | cuda | cuda:N
-    sweep: str = "all"  # none | draft_edit | goals | all: the inference-budget sweeps (paper Figs. 6-7)
+    sweep: Sweep = Sweep.all  # the inference-budget sweeps (paper Figs. 6-7)
     sweep_samples: int = 64  # test samples the sweeps use (the first ones; 0 = the same as the evaluation)
     sweep_steps: int = 6  # draft_edit: S_draft = 1 ... this, K = 0 ... this
     sweep_radii: list[float] = field(default_factory=lambda: [0.0, 0.6, 1.2, 2.4, 4.8])  # goals: NMS radii (m)
 
+    def __post_init__(self) -> None:
+        _choice(self, "sweep", Sweep, "eval.sweep")
+        for key in ("max_samples", "figures", "bootstrap_resamples", "sweep_samples"):
+            _require(getattr(self, key) >= 0, f"eval.{key}", ">= 0", getattr(self, key))
+        for key in ("stride", "batch_size", "best_of"):
+            _require(getattr(self, key) >= 1, f"eval.{key}", ">= 1", getattr(self, key))
+        if self.sweep in (Sweep.draft_edit, Sweep.all):
+            _require(1 <= self.sweep_steps <= DRAFT_POSITIONS, "eval.sweep_steps", f"1 ... {DRAFT_POSITIONS}",
+                     self.sweep_steps)
+        if self.sweep in (Sweep.goals, Sweep.all):
+            _require(len(self.sweep_radii) > 0 and min(self.sweep_radii) >= 0, "eval.sweep_radii",
+                     "NMS radii >= 0 m", list(self.sweep_radii))
 
-@dataclass
+    @property
+    def sweeps(self) -> tuple[str, ...]:
+        """The sweeps eval.sweep names."""
+        if self.sweep == Sweep.all:
+            return ("draft_edit", "goals")
+        return () if self.sweep == Sweep.none else (self.sweep.value,)
+
+
+# --- RL, export, tracking ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
 class RLConfig:
     n_goals: int = 3  # N_g goals per scene (top-k + NMS with decode.top_k, decode.nms_radius_m), sampled
     drafts_per_goal: int = 2  # I sampled drafts per goal: G = n_goals * drafts_per_goal rollouts per scene
@@ -218,7 +381,8 @@ class RLConfig:
     lambda_kl: float = 0.01  # weight of the k3 KL estimate against the frozen reference (the SFT checkpoint)
     credit_edit: bool = True  # False: drafting-only credit (the ablation)
     credit_goal: bool = True  # the decision (goal tokens unmasked from the all-[MASK] block) as transition 0
-    baseline: str = "goal"  # goal: goal step vs the scene, later steps vs their goal's drafts; group: eq. 16 for all
+    # goal: the goal step against the scene, later steps against their goal's drafts; group: eq. 16 for all
+    baseline: Baseline = Baseline.goal
     temperature: float = 1.0  # of the rollout policy (goals, drafting, AutoEdit); ratios and the KL are under it
     inner_steps: int = 2  # optimisation epochs over each batch of rollouts (the first one at ratio 1)
     steps: int = 30  # RL steps: rollouts of scenes_per_step train scenes, then inner_steps updates
@@ -243,22 +407,38 @@ class RLConfig:
     checkpoint: str = "outputs/sft/last.ckpt"
     out: str = "outputs/rl"
 
+    def __post_init__(self) -> None:
+        _choice(self, "baseline", Baseline, "rl.baseline")
+        for key in ("n_goals", "drafts_per_goal", "scenes_per_step", "inner_steps", "checkpoint_every",
+                    "shuffle_buffer", "reward_workers", "reward_chunk_scenes"):
+            _require(getattr(self, key) >= 1, f"rl.{key}", ">= 1", getattr(self, key))
+        for key in ("steps", "lambda_kl", "grad_clip", "weight_decay", "eval_samples", "torch_threads",
+                    "reward_max_retries"):
+            _require(getattr(self, key) >= 0, f"rl.{key}", ">= 0", getattr(self, key))
+        for key in ("lr", "clip_eps", "temperature", "reward_worker_cpus", "reward_timeout_s",
+                    "reward_start_timeout_s"):
+            _require(getattr(self, key) > 0, f"rl.{key}", "> 0", getattr(self, key))
 
-@dataclass
+
+@dataclass(frozen=True)
 class ExportConfig:
     checkpoint: str = "outputs/sft/last.ckpt"
     out: str = "outputs/export"  # prompt.onnx, actions.onnx and parity.json
     check_scenes: int = 8  # first test scenes the exported graphs are checked on against the checkpoint
     n_goals: int = 6  # goals per scene in the parity check's plans (every goal's draft and AutoEdit compared)
 
+    def __post_init__(self) -> None:
+        for key in ("check_scenes", "n_goals"):
+            _require(getattr(self, key) >= 1, f"export.{key}", ">= 1", getattr(self, key))
 
-@dataclass
+
+@dataclass(frozen=True)
 class TrackingConfig:
     tracking_uri: str = ""  # empty: MLFLOW_TRACKING_URI or sqlite:///mlruns.db in the repo
     experiment: str = "reflectdrive2"
 
 
-@dataclass
+@dataclass(frozen=True)
 class Config:
     data: DataConfig = field(default_factory=DataConfig)
     tokens: TokenConfig = field(default_factory=TokenConfig)
@@ -273,6 +453,31 @@ class Config:
     export: ExportConfig = field(default_factory=ExportConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
+    def __post_init__(self) -> None:
+        """The rules that tie sections together."""
+        cells = self.tokens.n_x * self.tokens.n_y
+        _require(self.decode.top_k <= cells, "decode.top_k", f"<= the {cells} goal cells of the token grid",
+                 self.decode.top_k)
+        for key, goals in (("eval.best_of", self.eval.best_of), ("rl.n_goals", self.rl.n_goals),
+                           ("export.n_goals", self.export.n_goals)):
+            _require(goals <= self.decode.top_k, key, f"<= decode.top_k ({self.decode.top_k}) goals", goals)
+        if self.pdms.processes <= 1:  # else each scene's PDM-Closed rollout would be computed twice
+            _require(self.eval.batch_size <= self.pdms.scene_cache_size, "eval.batch_size",
+                     f"<= pdms.scene_cache_size ({self.pdms.scene_cache_size})", self.eval.batch_size)
+
+
+# --- loading ----------------------------------------------------------------------------------------------------
+
+
+def _writable(node: DictConfig | ListConfig) -> None:
+    """Frozen dataclasses give read-only nodes; merging into them needs them writable (the result is frozen again
+    by to_object)."""
+    OmegaConf.set_readonly(node, False)
+    for key in node if isinstance(node, DictConfig) else range(len(node)):
+        child = node._get_node(key)
+        if isinstance(child, (DictConfig, ListConfig)):
+            _writable(child)
+
 
 def _merge(base: DictConfig, other: Any, origin: str) -> DictConfig:
     try:
@@ -282,28 +487,82 @@ def _merge(base: DictConfig, other: Any, origin: str) -> DictConfig:
         raise ConfigError(f"{origin}: bad setting '{key}': {str(e).splitlines()[0]}") from None
 
 
-def load_config(overrides: list[str] | None = None, path: str | Path | None = DEFAULT_PARAMS) -> Config:
-    """Schema defaults, then params.yaml (if path is given and exists), then `key=value` overrides."""
-    cfg = OmegaConf.structured(Config)
+def _load_yaml(path: Path, what: str) -> Any:
+    try:
+        return OmegaConf.load(path)
+    except Exception as e:  # yaml syntax errors come from several libraries
+        raise ConfigError(f"{path}: not valid YAML ({what}): {e}") from None
+
+
+def _build(merged: DictConfig) -> "Config":
+    try:
+        return OmegaConf.to_object(merged)  # type: ignore[return-value]
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None) or "?"
+        raise ConfigError(f"bad setting '{key}': {str(e).splitlines()[0]}") from None
+
+
+def load_config(args: list[str] | None = None, path: str | Path | None = DEFAULT_PARAMS) -> Config:
+    """Schema defaults, then params.yaml (if `path` is given and exists), then each argument in order: a recipe
+    file (a path ending in .yaml / .yml) or a `key=value` override."""
+    merged = OmegaConf.structured(Config)
+    _writable(merged)
     if path is not None and Path(path).exists():
-        try:
-            loaded = OmegaConf.load(path)
-        except Exception as e:  # yaml syntax errors come from several libraries
-            raise ConfigError(f"{path}: not valid YAML: {e}") from None
-        cfg = _merge(cfg, loaded, str(path))
-    for item in overrides or []:
-        if "=" not in item:
-            raise ConfigError(f"override '{item}': expected key=value")
-        cfg = _merge(cfg, OmegaConf.from_dotlist([item]), f"override '{item}'")
-    OmegaConf.set_readonly(cfg, True)
-    return cfg  # type: ignore[return-value]
+        merged = _merge(merged, _load_yaml(Path(path), "params"), str(path))
+    for item in args or []:
+        if "=" not in item and item.endswith(RECIPE_SUFFIXES):
+            recipe = Path(item)
+            if not recipe.is_file():
+                raise ConfigError(f"recipe {item}: no such file")
+            merged = _merge(merged, _load_yaml(recipe, "recipe"), f"recipe {item}")
+        elif "=" in item:
+            merged = _merge(merged, OmegaConf.from_dotlist([item]), f"override '{item}'")
+        else:
+            raise ConfigError(f"argument '{item}': expected key=value or a recipe file (.yaml)")
+    return _build(merged)
 
 
-def to_dict(cfg: Config) -> dict:
-    return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[arg-type,return-value]
+def to_dict(cfg: Any) -> dict:
+    """A config (or any of its sections) as plain Python values, choices as their names: for JSON, checkpoints
+    and MLflow."""
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, enum.Enum):
+            return value.value
+        if isinstance(value, (list, tuple)):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(cfg)
 
 
-def flat_params(cfg: Config | dict, prefix: str = "") -> dict[str, Any]:
+# Model fields that checkpoints written before the Optional overrides stored as 0 meaning "the preset's value".
+_LEGACY_PRESET_ZEROS = ("d_model", "n_layers", "n_heads", "ffn_hidden", "action_ffn_hidden", "vit_d_model",
+                        "vit_layers", "vit_heads", "vit_ffn_hidden", "patch_size", "camera_pool")
+
+
+def config_from_dict(values: dict, source: str = "config") -> Config:
+    """A plain dict (as `to_dict` writes it, e.g. a checkpoint's) -> the validated Config; `source` names it."""
+    model = dict(values.get("model", {}))
+    for key in _LEGACY_PRESET_ZEROS:
+        if model.get(key) == 0:
+            model[key] = None
+    merged = OmegaConf.structured(Config)
+    _writable(merged)
+    try:
+        merged = OmegaConf.merge(merged, {**values, "model": model})
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None) or "?"
+        raise ConfigError(f"{source}: config setting '{key}' does not fit the current schema: "
+                          f"{str(e).splitlines()[0]}") from None
+    try:
+        return _build(merged)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
+
+
+def flat_params(cfg: Any, prefix: str = "") -> dict[str, Any]:
     """Flattened `a.b.c: value` view, for MLflow params."""
     d = cfg if isinstance(cfg, dict) else to_dict(cfg)
     out: dict[str, Any] = {}
@@ -314,21 +573,3 @@ def flat_params(cfg: Config | dict, prefix: str = "") -> dict[str, Any]:
         else:
             out[name] = v
     return out
-
-
-def decode_config(base: DecodeConfig, **changes) -> DecodeConfig:
-    """A copy of a decode config (a dataclass or a read-only OmegaConf node) with some fields changed."""
-    values = OmegaConf.to_container(base) if OmegaConf.is_config(base) else asdict(base)
-    return DecodeConfig(**{**values, **changes})
-
-
-def config_from_dict(values: dict, source: str = "config") -> Config:
-    """A plain dict (as `to_dict` writes it) -> the validated, read-only Config; `source` names it in errors."""
-    try:
-        cfg = OmegaConf.merge(OmegaConf.structured(Config), values)
-    except OmegaConfBaseException as e:
-        key = getattr(e, "full_key", None) or "?"
-        raise ValueError(f"{source}: config setting '{key}' does not fit the current schema: "
-                         f"{str(e).splitlines()[0]}") from None
-    OmegaConf.set_readonly(cfg, True)
-    return cfg  # type: ignore[return-value]

@@ -254,7 +254,6 @@ class TargetBuilder:
 
     def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig, route_aux_points: int = 0,
                  route_spacing: float = 5.0):
-        _check_loss_config(cfg)
         self.tokenizer, self.cfg = tokenizer, cfg
         self.rasterize = DrivableRasterizer(tokenizer) if cfg.use_field else None
         self.route_aux_points, self.route_spacing = route_aux_points, route_spacing
@@ -302,24 +301,11 @@ def route_aux_loss(predicted: torch.Tensor, route_xy: torch.Tensor, route_valid:
     return (per_point * route_valid).sum() / route_valid.sum().clamp(min=1)
 
 
-def _check_loss_config(cfg: LossConfig) -> None:
-    if not (cfg.use_dlm or cfg.use_sap or cfg.use_field):
-        raise ValueError("loss.use_dlm/use_sap/use_field: expected at least one term switched on")
-    if not 0 < cfg.beta_min <= cfg.beta_max:
-        raise ValueError(f"loss.beta_min/beta_max: expected 0 < beta_min <= beta_max, got {cfg.beta_min}, "
-                         f"{cfg.beta_max}")
-    for name in ("alpha_max_deg", "lambda_sap", "lambda_field", "r_dac", "eps_safe", "field_margin",
-                 "lambda_route_aux"):
-        if getattr(cfg, name) < 0:
-            raise ValueError(f"loss.{name}: expected >= 0, got {getattr(cfg, name)}")
-
-
 class SupervisedObjective:
     """L_sup for one batch. The prompt is encoded once; the DLM block and the SAP block share its KV cache
     and go through the action pass together."""
 
     def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig):
-        _check_loss_config(cfg)
         self.tokenizer, self.cfg = tokenizer, cfg
 
     def __call__(self, model: Planner, inputs: PlannerInputs, targets: SupervisedTargets,

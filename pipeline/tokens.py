@@ -20,20 +20,6 @@ GOAL_POSITIONS = (ACTION_TOKENS - 2, ACTION_TOKENS - 1)  # (x8, y8)
 _STATIONARY_M = 1e-3  # consecutive waypoints closer than this keep the previous heading
 
 
-def _bin_count(lo: float, hi: float, resolution: float, axis: str) -> int:
-    if resolution <= 0:
-        raise ValueError(f"tokens.resolution: expected a positive bin size in metres, got {resolution}")
-    if hi <= lo:
-        raise ValueError(f"tokens.{axis}_max: expected > tokens.{axis}_min ({lo}), got {hi}")
-    n = round((hi - lo) / resolution)
-    if abs(n * resolution - (hi - lo)) > 1e-6 * max(1.0, hi - lo):
-        raise ValueError(
-            f"tokens.{axis}_min/{axis}_max: expected a range that is a whole number of bins of "
-            f"{resolution} m, got [{lo}, {hi}]"
-        )
-    return n
-
-
 @dataclass(frozen=True)
 class Tokenized:
     tokens: torch.Tensor  # (..., 16) int64 vocabulary ids
@@ -48,11 +34,10 @@ class TrajectoryTokenizer:
     """Fixed-resolution x/y bins; bin i of an axis covers [lo + i*res, lo + (i+1)*res)."""
 
     def __init__(self, cfg: TokenConfig):
-        self.resolution = float(cfg.resolution)
-        self.x_min, self.x_max = float(cfg.x_min), float(cfg.x_max)
-        self.y_min, self.y_max = float(cfg.y_min), float(cfg.y_max)
-        self.n_x = _bin_count(self.x_min, self.x_max, self.resolution, "x")
-        self.n_y = _bin_count(self.y_min, self.y_max, self.resolution, "y")
+        self.resolution = cfg.resolution
+        self.x_min, self.x_max = cfg.x_min, cfg.x_max
+        self.y_min, self.y_max = cfg.y_min, cfg.y_max
+        self.n_x, self.n_y = cfg.n_x, cfg.n_y
         self.x_offset, self.y_offset = 0, self.n_x
         self.mask_id = self.n_x + self.n_y
         self.vocab_size = self.n_x + self.n_y + 1

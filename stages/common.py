@@ -1,4 +1,5 @@
-"""What every stage shares: `key=value` overrides into a validated Config, and bad input as a one-line error."""
+"""What every stage shares: recipe files and `key=value` overrides into a validated Config, and bad input as a
+one-line error."""
 
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ def exit_on(errors: type[BaseException] | tuple[type[BaseException], ...], code:
 def parse_args(argv: list[str] | None = None) -> Config:
     args = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in args):
-        print("usage: python -m stages.<name> [key=value ...]   (keys: see params.yaml)")
+        print("usage: python -m stages.<name> [recipe.yaml ...] [key=value ...]   (keys: see params.yaml; recipes: "
+              "configs/)")
         raise SystemExit(0)
     with exit_on(ConfigError, 2):
         return load_config(args)

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from data_prep import shards
 from pipeline.config import Config
 from pipeline.devices import resolve_device
-from pipeline.evaluation.report import Report, first_samples, run_report, sweeps_to_run
+from pipeline.evaluation.report import Report, first_samples, run_report
 from stages.common import exit_on, parse_args
 
 
@@ -44,14 +44,13 @@ def _log_run(cfg: Config, report: Report, seconds: float) -> None:
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
     with exit_on((ValueError, RuntimeError), 2):
-        sweeps_to_run(cfg.eval)
-        samples = first_samples(lambda: shards.read_samples(cfg.data.out, "test"), int(cfg.eval.stride))
+        samples = first_samples(lambda: shards.read_samples(cfg.data.out, "test"), cfg.eval.stride)
         device = resolve_device(cfg.eval.device)
     from pipeline.model.checkpoint import load_planner
 
     planner, _ = load_planner(cfg.eval.checkpoint, map_location=device)
     planner = planner.to(device).eval()
-    available = -(-shards.read_manifest(cfg.data.out)["splits"]["test"]["samples"] // int(cfg.eval.stride))
+    available = -(-shards.read_manifest(cfg.data.out)["splits"]["test"]["samples"] // cfg.eval.stride)
     total = min(available, cfg.eval.max_samples or available)
     start = time.perf_counter()
     with tqdm(total=total, desc="evaluate", unit="scene", file=sys.stderr) as bar:

@@ -9,6 +9,7 @@ the first export.check_scenes test scenes of data.out; logs the figures and the 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import sys
 import time
@@ -35,13 +36,9 @@ def _log_run(cfg: Config, report: dict, files: list[Path]) -> None:
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
     with exit_on((ValueError, FileNotFoundError), 2):
-        if cfg.export.check_scenes < 1 or cfg.export.n_goals < 1:
-            raise ValueError(f"export.check_scenes and export.n_goals: expected >= 1, got "
-                             f"{cfg.export.check_scenes} and {cfg.export.n_goals}")
         samples = list(itertools.islice(shards.read_samples(cfg.data.out, "test"), cfg.export.check_scenes))
         if not samples:
             raise ValueError(f"{cfg.data.out}: the test split has no samples to check the export on")
-    from pipeline.config import decode_config
     from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
     from pipeline.io import atomic_write_json
     from pipeline.model.inputs import inputs_from_samples
@@ -53,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     files = export_onnx(planner, cfg.export.out)
     runtime = OnnxPlanner.load(cfg.export.out, planner.spec, planner.tokenizer)
     inputs = inputs_from_samples(samples, planner.spec)
-    report = parity_report(planner, runtime, inputs, decode_config(cfg.decode, n_goals=int(cfg.export.n_goals)))
+    report = parity_report(planner, runtime, inputs, dataclasses.replace(cfg.decode, n_goals=cfg.export.n_goals))
     report.update(checkpoint=cfg.export.checkpoint, seconds=time.perf_counter() - start,
                   bytes={p.name: p.stat().st_size for p in (files.prompt, files.actions)})
     atomic_write_json(Path(cfg.export.out) / PARITY_FILE, report)

@@ -86,13 +86,7 @@ def prepare(cfg: Config, force: bool = False) -> dict:
     if not force and shards.is_current(out, config):
         print(f"{out}: up to date (same data config and content hash); --force rewrites it", file=sys.stderr)
         return shards.read_manifest(out)
-    try:
-        report = SkipReport(cfg.data.on_error)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-    if cfg.data.processes < 0:
-        raise ConfigError(f"data.processes: expected 0 (one per CPU core) or a positive count, "
-                          f"got {cfg.data.processes}")
+    report = SkipReport(cfg.data.on_error)
     units = list(sources.get_source(cfg.data.source).work_units(cfg))
     if cfg.data.max_files > 0:
         units = units[: cfg.data.max_files]

@@ -17,7 +17,7 @@ import torch
 
 from pipeline.errors import DataError
 from pipeline.devices import resolve_device
-from pipeline.rl.train import check_settings, train, trainer_threads
+from pipeline.rl.train import train, trainer_threads
 from stages.common import exit_on, parse_args
 
 
@@ -25,7 +25,6 @@ def main(argv: list[str] | None = None) -> None:
     """`key=value` overrides as in every stage (stages.common.parse_args), then `train`."""
     cfg = parse_args(argv)
     with exit_on((ValueError, RuntimeError), 2):
-        check_settings(cfg)
         resolve_device(cfg.rl.device)
     torch.set_num_threads(trainer_threads(cfg))
     start = time.perf_counter()

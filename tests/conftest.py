@@ -1,4 +1,5 @@
-"""Shared test fixtures. Tests that read ../shared skip, saying why, where it is absent (a user's fresh clone)."""
+"""Shared fixtures. Tests that read ../shared skip, saying why, where it is absent (a user's fresh clone); with
+REFLECTDRIVE_REQUIRE_SHARED=1 (what .ci/run sets) its absence fails them instead."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ REPO = Path(__file__).resolve().parent.parent
 SHARED = Path(os.environ.get("REFLECTDRIVE_SHARED", REPO.parent / "shared"))
 NGSIM_DIR = SHARED / "data" / "commonroad_ngsim"
 PDMS_GOLDEN_DIR = SHARED / "reference" / "pdms_golden"
+REQUIRE_SHARED = os.environ.get("REFLECTDRIVE_REQUIRE_SHARED") == "1"
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
@@ -20,6 +22,8 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 def require_dir(path: Path) -> Path:
     if not path.is_dir():
+        if REQUIRE_SHARED:
+            pytest.fail(f"{path} is absent, and REFLECTDRIVE_REQUIRE_SHARED=1 says these tests must run here")
         pytest.skip(f"{path} is absent (../shared is only laid out for CI and developers, not a fresh clone)")
     return path
 
@@ -32,6 +36,18 @@ def ngsim_dir() -> Path:
 @pytest.fixture
 def pdms_golden_dir() -> Path:
     return require_dir(PDMS_GOLDEN_DIR)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def one_torch_thread():
+    """The test models are far too small for two threads to help, and on a busy 2-core machine their spin-waits
+    make each step many times slower."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import torch
 from pipeline.decode.asd import carry_plan, lite_frames, lite_plan, lite_tokens, previous_frames
 from pipeline.pdms.synthetic import straight_road
 from pipeline.tokens import GOAL_POSITIONS
-from test_decode import GREEDY, random_inputs, small_planner  # tests/ is on sys.path
+from tests.factories import GREEDY, random_inputs, small_planner
 
 
 def test_carrying_a_plan_shifts_it_one_step_and_moves_it_into_the_current_frame():

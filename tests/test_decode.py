@@ -1,49 +1,22 @@
 """Decision - draft - reflect decoding: NMS, goal proposal, drafting, AutoEdit, the batched loop and its record."""
 
-import dataclasses
 import math
 
 import pytest
 import torch
 
-from pipeline.config import DecodeConfig, ModelConfig, TokenConfig
+from pipeline.config import DecodeConfig
 from pipeline.decode import nms, plan, propose_goals, replay_log_probs, run_steps
 from pipeline.decode.autoedit import autoedit_steps
 from pipeline.decode.draft import DRAFT_POSITIONS, draft_steps, initial_tokens, unmask_schedule
 from pipeline.decode.policy import Sampling, choose_tokens
-from pipeline.model.inputs import PAD, PlannerInputs
+from pipeline.model.inputs import PlannerInputs
 from pipeline.model.planner import Planner
-from pipeline.model.spec import resolve_spec
 from pipeline.tokens import ACTION_TOKENS, GOAL_POSITIONS, TrajectoryTokenizer
+from tests.factories import GREEDY, SMALL_TOKENS, random_inputs, small_planner
 
-SMALL_MODEL = ModelConfig(
-    size="custom", d_model=32, n_layers=2, n_heads=4, ffn_hidden=64, action_ffn_hidden=16, vit_d_model=16,
-    vit_layers=1, vit_heads=2, vit_ffn_hidden=32, patch_size=8, camera_pool=2, image_height=16, image_width=32,
-    instruction_tokens=6,
-)
-SMALL_TOKENS = TokenConfig(x_min=-2.0, x_max=6.0, y_min=-2.0, y_max=2.0, resolution=0.5)  # 16 x + 8 y bins
-GREEDY = DecodeConfig(n_goals=3, top_k=24, nms_radius_m=1.2, s_draft=3, k_edit=2, edit_threshold=0.9)
 SAMPLED = DecodeConfig(n_goals=3, top_k=24, nms_radius_m=1.2, s_draft=4, k_edit=3, edit_threshold=0.9,
                        temperature=1.5, greedy=False)
-
-
-def small_planner(seed: int = 0, dtype: torch.dtype = torch.float32, coordinates: bool = True) -> Planner:
-    """`coordinates=False`: the plain action embedding table and output layer (no coordinate features/peak)."""
-    torch.manual_seed(seed)
-    spec = resolve_spec(SMALL_MODEL)
-    if not coordinates:
-        spec = dataclasses.replace(spec, coordinate_frequencies=0, coordinate_peak=False)
-    return Planner(spec, TrajectoryTokenizer(SMALL_TOKENS)).to(dtype).eval()
-
-
-def random_inputs(planner: Planner, b: int, seed: int = 0) -> PlannerInputs:
-    g = torch.Generator().manual_seed(seed)
-    s = planner.spec
-    words = torch.randint(2, 20, (b, s.instruction_tokens), generator=g)
-    words[torch.arange(s.instruction_tokens)[None] >= (torch.arange(b) % s.instruction_tokens + 1)[:, None]] = PAD
-    return PlannerInputs(
-        cameras=torch.randint(0, 256, (b, 2, 3, s.image_height, s.image_width, 3), generator=g, dtype=torch.uint8),
-        instruction=words, ego=torch.randn(b, 4, 10, generator=g))
 
 
 def random_trajectory_tokens(tok: TrajectoryTokenizer, r: int, seed: int = 0) -> torch.Tensor:
@@ -58,7 +31,7 @@ def token_map_planner(target: torch.Tensor, scale: float = 0.5) -> Planner:
     target[v] the logit scale * sqrt(d) and every other id 0 (attention and FFN outputs zeroed, so each action
     position's state is its own one-hot embedding, which the head reads out as target's row). At the default
     scale the predicted token is the argmax but with p ~ 0.5, below any usual edit threshold."""
-    planner = small_planner(coordinates=False)
+    planner = small_planner(coordinate_frequencies=0, coordinate_peak=False)
     tok, d = planner.tokenizer, planner.spec.d_model
     assert tok.vocab_size <= d
     with torch.no_grad():
@@ -341,7 +314,7 @@ def test_sampling_at_a_vanishing_temperature_is_greedy():
 
 
 def test_batched_plans_equal_per_scene_plans():
-    planner = small_planner(dtype=torch.float64)  # no float32 near-ties between batch shapes
+    planner = small_planner().to(torch.float64)  # no float32 near-ties between batch shapes
     inputs = random_inputs(planner, 4)
     batched = plan(planner, inputs, GREEDY, drafts_per_goal=2)
     for i in range(4):

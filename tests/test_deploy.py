@@ -17,21 +17,21 @@ from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
 from pipeline.deploy.graphs import example_inputs
 from pipeline.model.planner import Planner
 from pipeline.tokens import ACTION_TOKENS
-from test_evaluate import small_planner, stage_inputs  # tests/ is on sys.path
+from tests.factories import SCENE_TOKENS, small_planner, stage_inputs
 
 DECODE = DecodeConfig(n_goals=3, top_k=64, nms_radius_m=1.2, s_draft=3, k_edit=2, edit_threshold=0.9)
 
 
 def route_planner() -> Planner:
     torch.manual_seed(1)
-    planner = small_planner()
+    planner = small_planner(tokens=SCENE_TOKENS)
     spec = dataclasses.replace(planner.spec, route_points=4)
     return Planner(spec, planner.tokenizer).eval()
 
 
 @pytest.fixture(scope="module", params=["camera_only", "route_tokens"])
 def exported(request, tmp_path_factory):
-    planner = small_planner() if request.param == "camera_only" else route_planner()
+    planner = small_planner(tokens=SCENE_TOKENS) if request.param == "camera_only" else route_planner()
     out = tmp_path_factory.mktemp(request.param)
     export_onnx(planner, out)
     return planner, out
@@ -94,7 +94,7 @@ def test_export_writes_whole_files_and_refuses_a_training_planner(exported, tmp_
     planner, out = exported
     assert sorted(p.name for p in out.iterdir()) == ["actions.onnx", "prompt.onnx"]  # no .tmp left behind
     with pytest.raises(ValueError, match="eval"):
-        export_onnx(small_planner().train(), tmp_path)
+        export_onnx(small_planner(tokens=SCENE_TOKENS).train(), tmp_path)
 
 
 def test_loading_checks_the_folder_and_the_models_route_setting(exported, tmp_path):

@@ -7,53 +7,29 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import torch
-from omegaconf import OmegaConf
 
 from pipeline.evaluation.compare import read_scenes
-from pipeline.config import Config, DecodeConfig, EvalConfig, ModelConfig, TokenConfig
+from pipeline.config import Config, DecodeConfig, EvalConfig
 from pipeline.evaluation.evaluate import _TopScenes, evaluate, table
 from pipeline.evaluation.baselines import BASELINES, METRICS
 from pipeline.evaluation.sweeps import sweep_draft_edit, sweep_goals
 from pipeline.evaluation.report import SWEEP_FILES, first_samples, run_report
-from pipeline.model.planner import Planner
-from pipeline.model.spec import resolve_spec
 from pipeline.pdms import Scorer, constant_velocity_trajectory
-from pipeline.pdms.synthetic import ObjectSpec, busy_road, straight_road
-from pipeline.tokens import TrajectoryTokenizer
 from pipeline.evaluation.figures import bev, box_corners, view_extent
-
-SMALL_MODEL = ModelConfig(
-    size="custom", d_model=32, n_layers=2, n_heads=4, ffn_hidden=64, action_ffn_hidden=16, vit_d_model=16,
-    vit_layers=1, vit_heads=2, vit_ffn_hidden=32, patch_size=8, camera_pool=2, image_height=16, image_width=32,
-    instruction_tokens=6,
-)
-TOKENS = TokenConfig(x_min=-6.0, x_max=60.0, y_min=-8.0, y_max=8.0, resolution=0.5)
-
-
-def small_planner() -> Planner:
-    torch.manual_seed(0)
-    return Planner(resolve_spec(SMALL_MODEL), TrajectoryTokenizer(TOKENS)).eval()
-
-
-def scenes(n: int) -> list:
-    rng = np.random.default_rng(0)
-    out = []
-    for i in range(n):
-        s = busy_road(i, n_objects=12) if i % 2 else straight_road(8.0, (ObjectSpec(30.0, 0.0, vx=4.0),), lanes=2)
-        s = replace(s, cameras=rng.integers(0, 256, (2, 3, 16, 32, 3), dtype=np.uint8),
-                    meta={**s.meta, "log": f"{s.meta['log']}_{i}"})
-        out.append(s)
-    return out
-
+from tests import factories
+from tests.factories import SCENE_TOKENS, stage_inputs
+from tests.factories import road_scenes as scenes
 
 def config(tmp_path, **eval_changes) -> Config:
-    cfg = OmegaConf.structured(Config)
-    cfg.decode = DecodeConfig(n_goals=1, top_k=64, nms_radius_m=1.2, s_draft=3, k_edit=2, edit_threshold=0.9)
     settings = dict(out=str(tmp_path / "evaluate"), batch_size=3, best_of=3, figures=2, sweep_steps=3,
                     sweep_radii=[0.0, 1.2])
-    cfg.eval = EvalConfig(**{**settings, **eval_changes})
-    return cfg
+    return replace(Config(), decode=DecodeConfig(n_goals=1, top_k=64, nms_radius_m=1.2, s_draft=3, k_edit=2,
+                                                 edit_threshold=0.9),
+                   eval=EvalConfig(**{**settings, **eval_changes}))
+
+
+def small_planner():
+    return factories.small_planner(tokens=SCENE_TOKENS)
 
 
 def test_evaluation_scores_baselines_like_the_scorer_and_best_of_n_bounds_single(tmp_path):
@@ -155,7 +131,7 @@ def test_first_samples_takes_every_stride_th_sample():
     take = first_samples(lambda: iter(range(10)), stride=3)
     assert list(take(0)) == [0, 3, 6, 9] and list(take(2)) == [0, 3]
     with pytest.raises(ValueError, match="eval.stride"):
-        first_samples(lambda: iter([]), stride=0)
+        EvalConfig(stride=0)
 
 
 def test_figure_scenes_are_the_best_one_per_group():
@@ -171,25 +147,6 @@ def test_bev_geometry_hand_cases():
     assert np.allclose(sorted(map(tuple, corners.round(9))), sorted([(0, 4), (2, 4), (2, 0), (0, 0)]))
     lo_x, hi_x, lo_y, hi_y = view_extent([np.array([[50.0, -20.0], [10.0, 5.0]])])
     assert lo_x <= -10 and hi_x >= 60 and lo_y <= -28 and hi_y >= 13
-
-
-def stage_inputs(tmp_path, n_scenes: int):
-    """A shard folder of `n_scenes` scenes (the first in train, the rest in test) and a checkpoint of
-    small_planner(), in the layout pipeline.training.checkpoint.load_planner reads: what a stage CLI test needs."""
-    from data_prep.shards import DatasetWriter, encode_sample
-    from pipeline.config import to_dict
-
-    data = tmp_path / "shards"
-    with DatasetWriter(data, samples_per_shard=2) as writer:
-        for i, s in enumerate(scenes(n_scenes)):
-            writer.write(encode_sample(replace(s, meta={**s.meta, "split": "test" if i else "train"})))
-        writer.finish({}, {})
-    cfg = OmegaConf.structured(Config)
-    cfg.model, cfg.tokens = SMALL_MODEL, TOKENS
-    checkpoint = tmp_path / "sft.ckpt"
-    torch.save({"hyper_parameters": {"config": to_dict(cfg)},
-                "state_dict": {f"model.{k}": v for k, v in small_planner().state_dict().items()}}, checkpoint)
-    return data, checkpoint
 
 
 def test_stage_evaluates_a_checkpoint_on_test_shards_and_logs_to_mlflow(tmp_path):

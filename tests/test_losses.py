@@ -7,18 +7,18 @@ import shapely
 import torch
 
 from pipeline.errors import DataError
-from pipeline.config import LossConfig, ModelConfig, TokenConfig
+from pipeline.config import LossConfig
 from pipeline.losses import (
     DrivableRasterizer, SupervisedObjective, TargetBuilder, route_aux_loss, arc_lengths, dac_cost_field, eroded_drivable,
     field_log_barrier, field_loss, mask_tokens, perturb, rescale_progress, rotate, token_cross_entropy,
 )
 from pipeline.model.inputs import inputs_from_samples
 from pipeline.model.planner import Planner
-from pipeline.model.spec import resolve_spec
 from pipeline.scene import Agents, MapData, MapPolygon, Sample
 from pipeline.tokens import TrajectoryTokenizer, headings_from_waypoints
+from tests.factories import ROAD_TOKENS, SMALL_MODEL
 
-TOKENS = TokenConfig(x_min=-4.0, x_max=36.0, y_min=-10.0, y_max=10.0, resolution=0.5)  # 80 x 40 cells
+TOKENS = ROAD_TOKENS  # 80 x 40 cells
 
 
 def arc(radius: float, speed: float, left: bool = True) -> torch.Tensor:
@@ -280,9 +280,7 @@ def test_field_loss_skips_rows_without_a_field():
 
 # --- the objective ----------------------------------------------------------------------------------------
 
-MODEL = ModelConfig(size="custom", d_model=32, n_layers=2, n_heads=4, ffn_hidden=64, action_ffn_hidden=16,
-                    vit_d_model=16, vit_layers=1, vit_heads=2, vit_ffn_hidden=32, patch_size=8, camera_pool=2,
-                    image_height=16, image_width=32, instruction_tokens=6)
+MODEL = SMALL_MODEL
 
 
 def sample(i: int, with_road: bool = True) -> Sample:
@@ -301,7 +299,7 @@ def sample(i: int, with_road: bool = True) -> Sample:
 def make_batch(cfg: LossConfig, n: int = 3):
     tok = TrajectoryTokenizer(TOKENS)
     torch.manual_seed(0)
-    spec = resolve_spec(MODEL)
+    spec = MODEL.spec()
     planner = Planner(spec, tok)
     samples = [sample(i, with_road=i != 1) for i in range(n)]
     return planner, tok, inputs_from_samples(samples, spec), TargetBuilder(tok, cfg)(samples)
@@ -400,7 +398,7 @@ def test_route_aux_loss_hand_case():
 def aux_batch(cfg: LossConfig):
     tok = TrajectoryTokenizer(TOKENS)
     torch.manual_seed(0)
-    spec = resolve_spec(AUX_MODEL)
+    spec = AUX_MODEL.spec()
     planner = Planner(spec, tok)
     route = np.array([[-10.0, 0.5], [40.0, 2.0]])
     samples = [route_sample(i, route + [0.0, i]) for i in range(3)]

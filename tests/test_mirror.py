@@ -10,16 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from data_prep import shards
 from data_prep.cameras import CameraFrame, render_cameras
-from pipeline.config import RenderConfig, load_config
+from pipeline.config import RenderConfig
 from pipeline.errors import ConfigError
 from pipeline.pdms.synthetic import busy_road
 from pipeline.scene import COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT, Lane, MapData, MapPolygon
 from pipeline.training.batches import TrainBatches
 from pipeline.training.fit import train_sft
 from pipeline.training.mirror import mirror_sample, mirror_some, symmetric_rig
-from test_training import PER_SHARD, SMALL, TEST, TRAIN, make_sample  # noqa: F401 (tests/ is on sys.path)
+from tests.factories import driving_sample, small_config, training_samples, write_shards
 
 
 def _same(a, b) -> None:
@@ -45,7 +44,7 @@ def test_mirroring_twice_gives_the_sample_back_and_keeps_its_key():
 
 
 def test_every_field_is_reflected_in_the_ego_axis_by_hand():
-    base = make_sample(1, "train")
+    base = driving_sample(1, "train")
     lane = Lane("a", np.array([[0, 1], [10, 2]], np.float32), ["b"], left="l", right="r", speed_limit=13.0)
     s = replace(base, command=COMMAND_LEFT, instruction="Change lanes to the left, then turn right at the ramp",
                 ego_history=np.tile(np.array([1, 2, 0.3, 4, 0.5, 0.6, 0.7], np.float32), (4, 1)),
@@ -93,7 +92,7 @@ def test_the_camera_flip_is_the_render_of_the_mirrored_world():
 
 def test_symmetric_rig_and_seeded_draws():
     assert symmetric_rig([55.0, 0.0, -55.0]) and symmetric_rig([30.0, -30.0]) and not symmetric_rig([55.0, 0.0, -50.0])
-    samples = [make_sample(i, "train") for i in range(40)]
+    samples = [driving_sample(i, "train") for i in range(40)]
     a, b = mirror_some(samples, 0.5, 0, 7), mirror_some(samples, 0.5, 0, 7)
     flags = [s.meta.get("mirrored", False) for s in a]
     assert flags == [s.meta.get("mirrored", False) for s in b] and 5 < sum(flags) < 35
@@ -105,12 +104,8 @@ def test_symmetric_rig_and_seeded_draws():
 @pytest.fixture(scope="module")
 def mirror_data(tmp_path_factory):
     def write(yaws):
-        directory = tmp_path_factory.mktemp("shards")
-        with shards.DatasetWriter(directory, PER_SHARD) as writer:
-            for i in range(TRAIN + TEST):
-                writer.write(shards.encode_sample(make_sample(i, "train" if i < TRAIN else "test")))
-            writer.finish({"data": {"render": {"enabled": True, "camera_yaws_deg": yaws}}}, {})
-        return directory
+        return write_shards(tmp_path_factory.mktemp("shards"), training_samples(),
+                            config={"data": {"render": {"enabled": True, "camera_yaws_deg": yaws}}})
 
     return write([55.0, 0.0, -55.0]), write([50.0, 0.0, -55.0])
 
@@ -119,7 +114,7 @@ def _config(data, tmp_path, *overrides):
     base = [f"data.out={data}", f"train.out={tmp_path}", "train.batch_size=4", "train.num_workers=0",
             "train.shuffle_buffer=8", "loss.use_field=false", "train.accelerator=cpu", "train.devices=1",
             "train.max_steps=2"]
-    return load_config([*SMALL, *base, *overrides], path=None)
+    return small_config(*base, *overrides)
 
 
 def _batches(cfg, data, start, n):

@@ -7,41 +7,16 @@ import pytest
 import torch
 
 from pipeline.errors import DataError
-from pipeline.config import ModelConfig, TokenConfig, load_config
+from pipeline.config import ModelConfig, load_config
 from pipeline.model.backbone import attention_mask
 from pipeline.model.inputs import (
     PAD, UNK, WORD_IDS, PlannerInputs, cameras_to_float, ego_features, encode_instruction, inputs_from_samples,
     route_features,
 )
 from pipeline.model.planner import Planner, build_planner, parameter_counts
-from pipeline.model.spec import resolve_spec
 from pipeline.scene import Agents, MapData, Sample
 from pipeline.tokens import ACTION_TOKENS, TrajectoryTokenizer
-
-SMALL_MODEL = ModelConfig(
-    size="custom", d_model=32, n_layers=2, n_heads=4, ffn_hidden=64, action_ffn_hidden=16, vit_d_model=16,
-    vit_layers=1, vit_heads=2, vit_ffn_hidden=32, patch_size=8, camera_pool=2, image_height=16, image_width=32,
-    instruction_tokens=6,
-)
-SMALL_TOKENS = TokenConfig(x_min=-2.0, x_max=6.0, y_min=-2.0, y_max=2.0, resolution=0.5)  # 16 + 8 bins
-
-
-def small_planner(seed: int = 0) -> Planner:
-    torch.manual_seed(seed)
-    return Planner(resolve_spec(SMALL_MODEL), TrajectoryTokenizer(SMALL_TOKENS)).eval()
-
-
-def random_inputs(planner: Planner, b: int, seed: int = 0) -> PlannerInputs:
-    g = torch.Generator().manual_seed(seed)
-    s = planner.spec
-    words = torch.randint(2, 20, (b, s.instruction_tokens), generator=g)
-    lengths = torch.arange(b) % s.instruction_tokens + 1  # a different amount of padding per row
-    words[torch.arange(s.instruction_tokens)[None] >= lengths[:, None]] = PAD
-    return PlannerInputs(
-        cameras=torch.randint(0, 256, (b, 2, 3, s.image_height, s.image_width, 3), generator=g, dtype=torch.uint8),
-        instruction=words,
-        ego=torch.randn(b, 4, 10, generator=g),
-    )
+from tests.factories import SMALL_MODEL, SMALL_TOKENS, random_inputs, small_planner
 
 
 def random_actions(tok: TrajectoryTokenizer, b: int, seed: int = 0, mask_rate: float = 0.3) -> torch.Tensor:
@@ -56,16 +31,16 @@ def random_actions(tok: TrajectoryTokenizer, b: int, seed: int = 0, mask_rate: f
 
 
 def test_presets_and_custom_validation():
-    tiny = resolve_spec(ModelConfig())
+    tiny = ModelConfig().spec()
     assert (tiny.d_model, tiny.n_layers, tiny.camera_tokens, tiny.prompt_length) == (128, 4, 48, 48 + 16 + 4)
-    with pytest.raises(ValueError, match="model.d_model"):
-        resolve_spec(ModelConfig(size="custom"))
+    with pytest.raises(ValueError, match="model.size=custom: expected every model field set, got none for d_model"):
+        ModelConfig(size="custom")
     with pytest.raises(ValueError, match="model.n_heads"):
-        resolve_spec(ModelConfig(d_model=100, n_heads=3))
+        (ModelConfig(d_model=100, n_heads=3)).spec()
     with pytest.raises(ValueError, match="model.image_width"):
-        resolve_spec(ModelConfig(image_width=120))
+        (ModelConfig(image_width=120)).spec()
     with pytest.raises(ValueError, match="model.size"):
-        resolve_spec(ModelConfig(size="huge"))
+        (ModelConfig(size="huge")).spec()
 
 
 # --- attention pattern -----------------------------------------------------------------------------------
@@ -218,7 +193,7 @@ def test_route_aux_head_is_counted_apart_and_absent_by_default():
     plain = small_planner()
     assert plain.route_aux is None and not any(n.startswith("route_aux.") for n in plain.state_dict())
     torch.manual_seed(0)
-    aux = Planner(resolve_spec(dataclasses.replace(SMALL_MODEL, route_aux_points=5)), TrajectoryTokenizer(SMALL_TOKENS))
+    aux = Planner((dataclasses.replace(SMALL_MODEL, route_aux_points=5)).spec(), TrajectoryTokenizer(SMALL_TOKENS))
     counts, base = parameter_counts(aux), parameter_counts(plain)
     assert counts["route_aux"] == sum(p.numel() for p in aux.route_aux.parameters()) > 0
     assert counts["backbone"] == base["backbone"] and counts["total"] == base["total"] + counts["route_aux"]
@@ -231,7 +206,7 @@ def test_route_aux_head_is_counted_apart_and_absent_by_default():
     with pytest.raises(ValueError, match="no auxiliary route head"):
         plain.encode_prompt_with_route_aux(random_inputs(plain, 1))
     with pytest.raises(ValueError, match="model.route_aux_points"):
-        resolve_spec(dataclasses.replace(SMALL_MODEL, route_aux_points=-1))
+        (dataclasses.replace(SMALL_MODEL, route_aux_points=-1)).spec()
 
 
 # --- inputs ----------------------------------------------------------------------------------------------
@@ -258,7 +233,7 @@ def test_instruction_words():
 def test_every_source_instruction_is_in_the_vocabulary():
     from data_prep.route import instruction
 
-    spec = resolve_spec(ModelConfig())
+    spec = ModelConfig().spec()
     for command in range(4):
         for lane_change in (None, "left", "right"):
             for turn in (None, "straight", "left", "right"):
@@ -283,7 +258,7 @@ def test_ego_features_hand_case():
 
 
 def test_inputs_from_samples_and_bad_input():
-    spec = resolve_spec(SMALL_MODEL)
+    spec = SMALL_MODEL.spec()
     batch = inputs_from_samples([_sample(spec), _sample(spec, instruction="go")], spec)
     assert batch.cameras.shape == (2, 2, 3, 16, 32, 3) and batch.cameras.dtype == torch.uint8
     assert batch.instruction.shape == (2, 6) and batch.ego.shape == (2, 4, 10)
@@ -331,10 +306,10 @@ ROUTED_MODEL = replace(SMALL_MODEL, route_points=4)
 
 
 def test_route_tokens_extend_the_prompt_and_padding_is_ignored():
-    spec = resolve_spec(ROUTED_MODEL)
-    assert spec.prompt_length == resolve_spec(SMALL_MODEL).prompt_length + 4
+    spec = ROUTED_MODEL.spec()
+    assert spec.prompt_length == SMALL_MODEL.spec().prompt_length + 4
     with pytest.raises(ValueError, match="model.route_points"):
-        resolve_spec(replace(SMALL_MODEL, route_points=-1))
+        (replace(SMALL_MODEL, route_points=-1)).spec()
     torch.manual_seed(0)
     planner = Planner(spec, TrajectoryTokenizer(SMALL_TOKENS)).eval()
     base = random_inputs(planner, 2)
@@ -354,7 +329,7 @@ def test_route_tokens_extend_the_prompt_and_padding_is_ignored():
 
 
 def test_inputs_from_samples_route_and_bad_route():
-    spec = resolve_spec(ROUTED_MODEL)
+    spec = ROUTED_MODEL.spec()
     straight = MapData([], [], np.array([[-5.0, 0.0], [12.0, 0.0]], np.float32), [])
     batch = inputs_from_samples([replace(_sample(spec), map=straight), _sample(spec)], spec)
     assert batch.route.shape == (2, 4, 4)

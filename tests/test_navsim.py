@@ -26,7 +26,7 @@ from data_prep.nuplan_route import intersection_turn, plan_route
 from data_prep.nuplan_utm import lonlat_to_utm, utm_to_lonlat
 from pipeline.config import load_config
 from pipeline.scene import AGENT_TYPES, EgoParams
-import navsim_fixture as fx  # tests/navsim_fixture.py; pytest puts tests/ on sys.path
+from tests import navsim_fixture as fx
 
 W, H = 32, 16
 

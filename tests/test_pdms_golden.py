@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import PDMS_GOLDEN_DIR
+from tests.conftest import PDMS_GOLDEN_DIR
 from pipeline.pdms.aggregate import paired_scores
 from pipeline.pdms.comfort import ComfortFilters
 from pipeline.pdms.constants import COMFORT_TESTS

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_shards import _flip_byte, assert_same, random_sample
 
 from data_prep import shards, sources
 from data_prep.skips import SkipReport
@@ -26,6 +25,7 @@ from pipeline.errors import DataError
 from pipeline.config import load_config, to_dict
 from pipeline.errors import ConfigError
 from stages.prepare import main, prepare
+from tests.factories import assert_same, flip_byte, random_sample
 
 REPO = Path(__file__).resolve().parent.parent
 UNITS: list[dict] = []
@@ -157,7 +157,7 @@ def test_rerun_is_a_noop_unless_config_changes_or_forced(tmp_path, units):
     prepare(config(out, "data.samples_per_shard=2"), force=True)
     assert CALLS["work_units"] == calls + 1
 
-    _flip_byte(out / "train-000001.tar", 700)  # edited shards no longer match the manifest's hash: rewrite
+    flip_byte(out / "train-000001.tar", 700)  # edited shards no longer match the manifest's hash: rewrite
     assert prepare(config(out, "data.samples_per_shard=2"))["content_hash"] == first["content_hash"]
     assert CALLS["work_units"] == calls + 2
 
@@ -184,7 +184,7 @@ def test_unknown_source_names_the_known_ones(tmp_path, capsys):
 
 def test_bad_settings_are_config_errors(tmp_path, units):
     units({"split": "train", "samples": 1})
-    with pytest.raises(ConfigError, match="data.on_error: expected 'skip' or 'raise', got 'ignore'"):
+    with pytest.raises(ConfigError, match=r"data.on_error'?: Invalid value 'ignore', expected one of \[skip, raise\]"):
         prepare(config(tmp_path / "out", "data.on_error=ignore"))
     with pytest.raises(ConfigError, match="data.processes: expected 0 .* got -2"):
         prepare(config(tmp_path / "out", "data.processes=-2"))
@@ -217,7 +217,7 @@ def test_killed_prepare_leaves_whole_shards_and_no_manifest(tmp_path, units):
     specs = [{"split": "train", "samples": 6}, {"split": "test", "samples": 1},
              {"split": "train", "samples": 3, "kill_at": 1}]
     out = tmp_path / "out"
-    script = (f"import sys; sys.path.insert(0, {str(REPO / 'tests')!r}); import test_prepare as t; "
+    script = ("import tests.test_prepare as t; "
               f"t.UNITS[:] = t.make_units(*{specs!r}); "
               f"t.prepare(t.config(t.Path({str(out)!r})))")
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, timeout=120)

@@ -6,55 +6,15 @@ import math
 import pytest
 import torch
 
-from pipeline.config import load_config
 from pipeline.decode.plan import plan
-from pipeline.model.inputs import PAD, PlannerInputs
-from pipeline.model.planner import build_planner
 from pipeline.rl.objective import (
     clipped_objective, credited_transitions, goal_conditioned_advantages, group_advantages, k3_kl,
 )
 from pipeline.rl.rollout import Rollouts, rollout_decode_config, transition_log_probs
 from pipeline.tokens import GOAL_POSITIONS
-
-# A model and token grid small enough for milliseconds per pass; the grid covers a 4 s plan at up to 14 m/s.
-TINY = [
-    "model.size=custom", "model.d_model=32", "model.n_layers=2", "model.n_heads=4", "model.ffn_hidden=64",
-    "model.action_ffn_hidden=16", "model.vit_d_model=16", "model.vit_layers=1", "model.vit_heads=2",
-    "model.vit_ffn_hidden=32", "model.patch_size=8", "model.camera_pool=2", "model.image_height=16",
-    "model.image_width=32", "model.instruction_tokens=6",
-    "tokens.x_min=-4.0", "tokens.x_max=60.0", "tokens.y_min=-8.0", "tokens.y_max=8.0", "tokens.resolution=1.0",
-    "decode.top_k=32", "decode.s_draft=3", "decode.k_edit=2", "decode.edit_threshold=0.9",
-    "rl.n_goals=2", "rl.drafts_per_goal=2",
-]
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models run fastest on one thread (two threads on a loaded 2-core machine mostly wait on each other)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def tiny_config(*overrides: str):
-    return load_config([*TINY, *overrides], path=None)
-
-
-def tiny_planner(cfg, seed: int = 0):
-    torch.manual_seed(seed)
-    return build_planner(cfg).eval()
-
-
-def random_inputs(planner, b: int, seed: int = 0) -> PlannerInputs:
-    g = torch.Generator().manual_seed(seed)
-    s = planner.spec
-    words = torch.randint(2, 20, (b, s.instruction_tokens), generator=g)
-    words[:, 4:] = PAD
-    return PlannerInputs(
-        cameras=torch.randint(0, 256, (b, 2, 3, s.image_height, s.image_width, 3), generator=g, dtype=torch.uint8),
-        instruction=words, ego=torch.randn(b, 4, 10, generator=g))
-
+from tests.factories import config_planner as tiny_planner
+from tests.factories import random_inputs
+from tests.factories import rl_config as tiny_config
 
 def recorded_rollouts(cfg, planner, b: int = 3, seed: int = 0) -> Rollouts:
     inputs = random_inputs(planner, b, seed)

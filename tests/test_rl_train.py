@@ -15,11 +15,11 @@ from pipeline.config import to_dict
 from pipeline.pdms import Scorer
 from pipeline.pdms.synthetic import busy_road
 from pipeline.rl import train as rl_train
-from pipeline.rl.ray_runtime import connect, isolated_ray_env
 from pipeline.rl.rollout import sample_rollouts, transition_log_probs
 from pipeline.tokens import GOAL_POSITIONS
 from pipeline.model.checkpoint import load_planner, read_checkpoint
-from test_rl_objective import one_thread, tiny_config, tiny_planner  # noqa: F401 (tests/ is on sys.path)
+from tests.factories import config_planner as tiny_planner
+from tests.factories import rl_config as tiny_config
 
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # actors unpickle ToyRewards' scorer
 

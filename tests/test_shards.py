@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import io
 import json
@@ -16,59 +15,8 @@ from PIL import Image
 from data_prep import shards
 from pipeline.errors import DataError
 from data_prep.stream import sample_pipeline, shard_urls, training_stream
-from pipeline.scene import AGENT_FRAMES, AGENT_TYPES, POLYGON_TYPES, Agents, Lane, MapData, MapPolygon, Sample
-
-
-def random_sample(rng: np.random.Generator, split: str = "train", index: int = 0, cameras: bool = True,
-                  agents: int | None = None, source: str = "synthetic") -> Sample:
-    """A Sample with every field filled with random values of the Sample schema's types and shapes."""
-    a = int(rng.integers(0, 6)) if agents is None else agents
-    states = rng.normal(size=(a, AGENT_FRAMES, 5)).astype(np.float32)
-    valid = rng.random((a, AGENT_FRAMES)) > 0.3
-    states[~valid] = np.nan  # invalid frames may hold anything, NaN included
-    polygons = [MapPolygon(id=f"p{i}", type=POLYGON_TYPES[i % len(POLYGON_TYPES)],
-                           exterior=rng.normal(size=(int(rng.integers(3, 9)), 2)).astype(np.float32) * 50)
-                for i in range(int(rng.integers(0, 4)))]
-    lanes = [Lane(id=f"l{i}", centerline=rng.normal(size=(int(rng.integers(2, 12)), 2)).astype(np.float32),
-                  successors=[f"l{i + 1}"] if i % 2 == 0 else [], left=None if i % 3 else f"l{i + 7}",
-                  right=f"l{i + 8}" if i % 2 else None, speed_limit=None if i % 2 else 13.4 + i)
-             for i in range(int(rng.integers(0, 5)))]
-    return Sample(
-        ego_history=rng.normal(size=(4, 7)).astype(np.float32),
-        command=int(rng.integers(0, 4)),
-        instruction=f"keep lane, überhole {index}",  # non-ASCII text must survive too
-        expert=rng.normal(size=(8, 3)).astype(np.float32),
-        agents=Agents(tokens=[f"agent-{index}-{i}" for i in range(a)],
-                      types=rng.integers(0, len(AGENT_TYPES), a).astype(np.int8),
-                      size=rng.uniform(0.5, 12, (a, 3)).astype(np.float32), states=states, valid=valid),
-        map=MapData(polygons=polygons, lanes=lanes, route_lane_ids=[lane.id for lane in lanes[:2]],
-                    route=rng.normal(size=(int(rng.integers(0, 20)), 2)).astype(np.float32)),
-        cameras=rng.integers(0, 256, (2, 3, 8, 16, 3), dtype=np.uint8) if cameras else None,
-        meta={"source": source, "log": f"log{index // 3}", "ego_id": index, "t0": 0.1 * index + 1 / 3,
-              "split": split, "location": "nowhere", "ego": {"length": 4.5, "width": 1.9, "height": 1.5,
-                                                             "rear_axle_to_center": 1.3, "wheel_base": 2.7}},
-    )
-
-
-def assert_same(a, b, path: str = "sample") -> None:
-    """Field-by-field equality: same types, arrays with the same dtype, shape and values (NaN = NaN)."""
-    assert type(a) is type(b), f"{path}: {type(a).__name__} != {type(b).__name__}"
-    if dataclasses.is_dataclass(a):
-        for f in dataclasses.fields(a):
-            assert_same(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
-    elif isinstance(a, np.ndarray):
-        assert (a.dtype, a.shape) == (b.dtype, b.shape), f"{path}: {a.dtype}{a.shape} != {b.dtype}{b.shape}"
-        np.testing.assert_array_equal(a, b, err_msg=path)
-    elif isinstance(a, dict):
-        assert a.keys() == b.keys(), path
-        for k in a:
-            assert_same(a[k], b[k], f"{path}[{k!r}]")
-    elif isinstance(a, list):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            assert_same(x, y, f"{path}[{i}]")
-    else:
-        assert a == b, f"{path}: {a!r} != {b!r}"
+from pipeline.scene import Lane, Sample
+from tests.factories import assert_same, flip_byte, random_sample
 
 
 def write_dataset(directory: Path, samples: list[Sample], per_shard: int = 3) -> dict:
@@ -195,17 +143,11 @@ def test_truncated_shard_is_refused_naming_it(dataset, where):
         list(sample_pipeline(urls, expected_samples=counts, shuffle=False))
 
 
-def _flip_byte(path: Path, offset: int) -> None:
-    data = bytearray(path.read_bytes())
-    data[offset] ^= 0x5A
-    path.write_bytes(bytes(data))
-
-
 def test_corrupt_member_is_refused_naming_shard_and_sample(dataset):
     directory, _, _ = dataset
     path = directory / "train-000000.tar"
     header, data, name = next(o for o in _tar_offsets(path) if o[2] == "00000001.expert.npy")
-    _flip_byte(path, data + 130)  # inside the array values: only the digest can tell
+    flip_byte(path, data + 130)  # inside the array values: only the digest can tell
     with pytest.raises(DataError, match=r"train-000000\.tar: field '00000001\.sha256'"):
         list(shards.read_samples(directory, "train"))
 
@@ -217,7 +159,7 @@ def test_corrupt_tar_header_is_refused_naming_shard(dataset, member, field):
     directory, _, _ = dataset
     path = directory / "train-000000.tar"
     header, _, _ = [o for o in _tar_offsets(path) if o[2].startswith("00000001.")][member]
-    _flip_byte(path, header + 3)  # a name byte: the header checksum fails and tarfile ends the archive there
+    flip_byte(path, header + 3)  # a name byte: the header checksum fails and tarfile ends the archive there
     with pytest.raises(DataError, match=rf"train-000000\.tar: field {field}"):
         list(shards.read_samples(directory, "train"))
 

@@ -13,10 +13,9 @@ import pytest
 import torch
 
 from data_prep import shards
-from pipeline.config import load_config, to_dict
+from pipeline.config import to_dict
 from pipeline.errors import ConfigError
 from pipeline.model.inputs import inputs_from_samples
-from pipeline.scene import Agents, MapData, MapPolygon, Sample
 from pipeline.tokens import ACTION_TOKENS
 from pipeline.training.batches import TrainBatches
 from pipeline.training.datamodule import SFTDataModule
@@ -26,60 +25,20 @@ from pipeline.training.batches import DropSkips, unbatched
 from pipeline.training.checkpoint import run_info
 from pipeline.model.checkpoint import read_checkpoint
 from pipeline.training.schedule import warmup_cosine
-
-# A planner and token grid far below `tiny`, so that a few steps take well under a second.
-SMALL = [
-    "model.size=custom", "model.d_model=32", "model.n_layers=2", "model.n_heads=4", "model.ffn_hidden=64",
-    "model.action_ffn_hidden=16", "model.vit_d_model=16", "model.vit_layers=1", "model.vit_heads=2",
-    "model.vit_ffn_hidden=32", "model.patch_size=8", "model.camera_pool=2", "model.image_height=16",
-    "model.image_width=32", "model.instruction_tokens=6",
-    "tokens.x_min=-4.0", "tokens.x_max=36.0", "tokens.y_min=-10.0", "tokens.y_max=10.0", "tokens.resolution=0.5",
-]
-TRAIN, TEST, PER_SHARD = 12, 6, 4  # 3 train shards, 2 test shards
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """This planner is far too small for two threads to help, and on a busy 2-core machine their spin-waits
-    make each step up to 30x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def make_sample(i: int, split: str) -> Sample:
-    rng = np.random.default_rng(i)
-    speed, curve = 2.0 + 0.5 * (i % 7), 0.02 * ((i % 5) - 2)
-    t = 0.5 * np.arange(1, 9)
-    heading = curve * speed * t
-    xy = np.stack([speed * t, 0.5 * curve * (speed * t) ** 2], 1)
-    road = np.array([[-50, -4], [100, -4], [100, 4], [-50, 4]], np.float32)
-    return Sample(
-        ego_history=np.c_[np.zeros((4, 3)), np.full((4, 1), speed), np.zeros((4, 3))].astype(np.float32),
-        command=1, instruction="keep lane" if i % 2 else "turn left at the intersection",
-        expert=np.c_[xy, heading].astype(np.float32), agents=Agents.empty(),
-        map=MapData([MapPolygon("r", "ROADBLOCK", road)], [], np.array([[-50, 0], [100, 0]], np.float32), []),
-        cameras=rng.integers(0, 256, (2, 3, 16, 32, 3), dtype=np.uint8),
-        meta={"source": "test", "log": f"log{i // 3}", "ego_id": str(i), "t0": float(i), "split": split},
-    )
-
+from tests.factories import (
+    PER_SHARD, TEST_SAMPLES, TRAIN_SAMPLES, driving_sample, settings, small_config, training_samples, write_shards,
+)
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
-    directory = tmp_path_factory.mktemp("shards")
-    with shards.DatasetWriter(directory, PER_SHARD) as writer:
-        for i in range(TRAIN + TEST):
-            writer.write(shards.encode_sample(make_sample(i, "train" if i < TRAIN else "test")))
-        writer.finish({"data": "test"}, {})
-    return directory
+    return write_shards(tmp_path_factory.mktemp("shards"), training_samples())
 
 
 def config(data_dir: Path, out: Path, *overrides: str):
     base = [f"data.out={data_dir}", f"train.out={out}", "train.max_steps=8", "train.batch_size=4",
             "train.checkpoint_every=4", "train.warmup_steps=2", "train.num_workers=0", "train.shuffle_buffer=8",
             "train.accelerator=cpu", "train.devices=1"]
-    return load_config([*SMALL, *base, *overrides], path=None)
+    return small_config(*base, *overrides)
 
 
 def weights(path: Path) -> dict[str, torch.Tensor]:
@@ -183,8 +142,8 @@ def test_resume_refuses_other_data(data_dir, straight_run, tmp_path):
     out, _ = straight_run
     other = tmp_path / "other"
     with shards.DatasetWriter(other, PER_SHARD) as writer:
-        for i in range(TRAIN + TEST):
-            writer.write(shards.encode_sample(make_sample(100 + i, "train" if i < TRAIN else "test")))
+        for i in range(TRAIN_SAMPLES + TEST_SAMPLES):
+            writer.write(shards.encode_sample(driving_sample(100 + i, "train" if i < TRAIN_SAMPLES else "test")))
         writer.finish({"data": "other"}, {})
     with pytest.raises(ConfigError, match="content hash"):
         train_sft(config(other, tmp_path / "o", f"train.resume={out / 'last.ckpt'}"), tracking=False)
@@ -214,9 +173,9 @@ def test_train_stream_resumes_at_any_step(data_dir, tmp_path, workers):
 
     full = _keys(loader(0), 12)
     seen = [k for b in full for k in b]
-    assert all(len(b) == 4 for b in full) and len(set(seen)) == TRAIN
+    assert all(len(b) == 4 for b in full) and len(set(seen)) == TRAIN_SAMPLES
     if workers == 0:  # every epoch (12 samples = 3 batches) holds each train sample once, in a new order
-        epochs = [seen[i:i + TRAIN] for i in range(0, 3 * TRAIN, TRAIN)]
+        epochs = [seen[i:i + TRAIN_SAMPLES] for i in range(0, 3 * TRAIN_SAMPLES, TRAIN_SAMPLES)]
         assert sorted(epochs[0]) == sorted(epochs[1]) == sorted(epochs[2]) and epochs[0] != epochs[1]
     for start in (1, 3, 5, 7, 9):  # within the first epoch, at an epoch's start, several epochs on
         assert _keys(loader(start), 12 - start) == full[start:]
@@ -241,7 +200,7 @@ def test_resuming_skips_whole_epochs_without_opening_their_shards(data_dir, tmp_
     uninterrupted = _keys(TrainBatches(cfg, str(data_dir)), 8)  # 32 records: epochs 0 and 1, then 8 of epoch 2
     opened.clear()
     assert next(iter(TrainBatches(cfg, str(data_dir), start_step=7))).keys == uninterrupted[7]
-    assert sorted(opened) == sorted(set(opened)) and len(opened) <= TRAIN // PER_SHARD  # epoch 2's shards only
+    assert sorted(opened) == sorted(set(opened)) and len(opened) <= TRAIN_SAMPLES // PER_SHARD  # epoch 2's shards only
 
 
 def test_too_few_shards_for_the_workers_is_a_config_error(data_dir, tmp_path):
@@ -296,7 +255,7 @@ def test_datamodule_splits_batches_the_test_split_in_order(data_dir, tmp_path):
     dm = SFTDataModule(config(data_dir, tmp_path, "train.batch_size=4"))
     dm.setup("validate")
     keys = [k for b in dm.val_dataloader() for k in b.keys]
-    assert keys == [make_sample(i, "test").key for i in range(TRAIN, TRAIN + TEST)]
+    assert keys == [driving_sample(i, "test").key for i in range(TRAIN_SAMPLES, TRAIN_SAMPLES + TEST_SAMPLES)]
 
 
 def test_warmup_then_cosine_schedule():
@@ -325,7 +284,7 @@ def test_stage_logs_to_mlflow_and_a_resume_continues_the_run(data_dir, tmp_path,
     uri = f"sqlite:///{tmp_path / 'mlruns.db'}"
     MlflowClient(uri).create_experiment("t", artifact_location=(tmp_path / "artifacts").as_uri())
     out = tmp_path / "sft"
-    args = [*SMALL, f"data.out={data_dir}", f"train.out={out}", "train.max_steps=3", "train.batch_size=4",
+    args = [*settings(), f"data.out={data_dir}", f"train.out={out}", "train.max_steps=3", "train.batch_size=4",
             "train.checkpoint_every=2", "train.num_workers=0", "train.accelerator=cpu", "train.devices=1",
             f"tracking.tracking_uri={uri}", "tracking.experiment=t"]
     main(args)
@@ -360,7 +319,7 @@ def test_stage_trains_with_ddp_on_two_cpu_processes(data_dir, tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlruns.db'}"
     MlflowClient(uri).create_experiment("t", artifact_location=(tmp_path / "artifacts").as_uri())
     out = tmp_path / "sft"
-    args = [*SMALL, f"data.out={data_dir}", f"train.out={out}", "train.max_steps=4", "train.batch_size=4",
+    args = [*settings(), f"data.out={data_dir}", f"train.out={out}", "train.max_steps=4", "train.batch_size=4",
             "train.num_workers=0", "train.accelerator=cpu", "train.devices=2", "train.strategy=ddp",
             "train.torch_threads=1", f"tracking.tracking_uri={uri}", "tracking.experiment=t"]
     repo = Path(__file__).resolve().parent.parent

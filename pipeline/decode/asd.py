@@ -59,7 +59,7 @@ def lite_plan(planner: GoalPasses, cache: PromptCache, carried_xy: torch.Tensor,
     if planner.training:
         raise ValueError("lite_plan: expected planner.eval() (dropout would randomise the plans)")
     sampling = Sampling.from_config(cfg, generator)
-    steps = lite_steps(planner.tokenizer.mask_id, k_edit, float(cfg.edit_threshold), sampling)
+    steps = lite_steps(planner.tokenizer.mask_id, k_edit, cfg.edit_threshold, sampling)
     tokens = lite_tokens(planner.tokenizer, carried_xy.to(cache.prompt_valid.device))
     return run_steps(planner, cache, tokens, steps, sampling.temperature)
 

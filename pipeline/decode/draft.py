@@ -12,11 +12,11 @@ import functools
 
 import torch
 
+from pipeline.config import DRAFT_POSITIONS
 from pipeline.decode.policy import Sampling, choose_tokens
 from pipeline.decode.steps import Step, StepResult
 from pipeline.tokens import ACTION_TOKENS, GOAL_POSITIONS
 
-DRAFT_POSITIONS = ACTION_TOKENS - len(GOAL_POSITIONS)  # 14 masked at the start of a draft
 
 
 def initial_tokens(goal_tokens: torch.Tensor, mask_id: int) -> torch.Tensor:

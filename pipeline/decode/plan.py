@@ -50,8 +50,8 @@ class Plans:
 
 
 def decoding_steps(cfg: DecodeConfig, mask_id: int, sampling: Sampling) -> list[Step]:
-    return (draft_steps(int(cfg.s_draft), mask_id, sampling)
-            + autoedit_steps(int(cfg.k_edit), float(cfg.edit_threshold), sampling))
+    return (draft_steps(cfg.s_draft, mask_id, sampling)
+            + autoedit_steps(cfg.k_edit, cfg.edit_threshold, sampling))
 
 
 @torch.no_grad()
@@ -66,8 +66,8 @@ def plan_cached(planner: Planner, cache: PromptCache, cfg: DecodeConfig, *, draf
     tok = planner.tokenizer
     sampling = Sampling.from_config(cfg, generator)
     steps = decoding_steps(cfg, tok.mask_id, sampling)  # validates the step settings before any work
-    goals = propose_goals(planner.goal_log_posterior(cache), tok, int(cfg.n_goals), int(cfg.top_k),
-                          float(cfg.nms_radius_m), sampling)
+    goals = propose_goals(planner.goal_log_posterior(cache), tok, cfg.n_goals, cfg.top_k,
+                          cfg.nms_radius_m, sampling)
     b, g = goals.valid.shape
     fan_out = g * drafts_per_goal
     rows = torch.arange(b, device=cache.prompt_valid.device).repeat_interleave(fan_out)

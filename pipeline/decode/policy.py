@@ -29,7 +29,7 @@ class Sampling:
 
     @staticmethod
     def from_config(cfg: DecodeConfig, generator: torch.Generator | None = None) -> "Sampling":
-        return Sampling(greedy=cfg.greedy, temperature=float(cfg.temperature), generator=generator)
+        return Sampling(greedy=cfg.greedy, temperature=cfg.temperature, generator=generator)
 
 
 def gumbel_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:

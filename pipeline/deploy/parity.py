@@ -3,10 +3,10 @@ block, and the plans of the whole decision - draft - reflect loop, on the same i
 
 from __future__ import annotations
 
+import dataclasses
 import torch
 
 from pipeline.config import DecodeConfig
-from pipeline.config import decode_config
 from pipeline.decode.plan import plan
 from pipeline.model.inputs import PlannerInputs
 from pipeline.model.planner import GoalPasses, Planner
@@ -32,7 +32,7 @@ def parity_report(planner: Planner, runtime: GoalPasses, inputs: PlannerInputs, 
                            generator=torch.Generator().manual_seed(seed))
     goal_gap, goal_support = _logit_gap(planner.goal_log_posterior(ref_cache), runtime.goal_log_posterior(cache))
     step_gap, step_support = _logit_gap(planner.action_logits(ref_cache, tokens), runtime.action_logits(cache, tokens))
-    greedy = decode_config(decode, greedy=True)
+    greedy = dataclasses.replace(decode, greedy=True)
     ref, got = plan(planner, inputs, greedy), plan(runtime, inputs, greedy)
     xy_gap = planner.tokenizer.detokenize(ref.final_tokens) - planner.tokenizer.detokenize(got.final_tokens)
     return {

@@ -47,7 +47,7 @@ def evaluate_baselines(samples: Iterable[Sample], cfg: PDMSConfig, chunk: int = 
                        progress: Callable[[int], None] | None = None) -> dict:
     """Score the three baselines on every sample over cfg.processes processes (1 = this process)."""
     rows: list[dict] = []
-    processes = int(cfg.processes)
+    processes = cfg.processes
     pool = ScoringPool(processes, cfg) if processes > 1 else None
     scorer = Scorer(cfg)
     try:

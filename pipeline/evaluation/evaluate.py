@@ -9,6 +9,7 @@ like the paper's tables.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable, Iterator, Sequence
@@ -16,7 +17,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import numpy as np
 import torch
 
-from pipeline.config import Config, DecodeConfig, decode_config
+from pipeline.config import Config, DecodeConfig
 from pipeline.decode.plan import Plans, plan_cached
 from pipeline.evaluation.baselines import BASELINE_LABELS, BASELINES, METRICS, markdown_table, summarise
 from pipeline.evaluation.bootstrap import ClusterBootstrap
@@ -26,9 +27,6 @@ from pipeline.model.inputs import inputs_from_samples
 from pipeline.model.kv import PromptCache
 from pipeline.model.planner import Planner
 from pipeline.scene import Sample
-
-SWEEPS = ("none", "draft_edit", "goals", "all")
-
 
 def method_labels(label: str, best_of: int) -> dict[str, str]:
     """Row key -> the table's row name; `label` names the checkpoint's training regime (SFT, RL, ...)."""
@@ -140,17 +138,14 @@ def pick(scores: dict[str, np.ndarray], i: int, j: int) -> dict[str, float]:
 def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
              progress: Callable[[int], None] | None = None) -> Evaluation:
     """Plan every sample with cfg.decode at N_g = cfg.eval.best_of goals; score it next to the baselines."""
-    ev, g = cfg.eval, int(cfg.eval.best_of)
-    if g < 1:
-        raise ValueError(f"eval.best_of: expected >= 1, got {g}")
-    check_eval_settings(cfg)
-    decode = decode_config(cfg.decode, n_goals=g)
-    runner = ScenePlanner(planner, int(ev.seed), bool(decode.greedy))
+    ev, g = cfg.eval, cfg.eval.best_of
+    decode = dataclasses.replace(cfg.decode, n_goals=g)
+    runner = ScenePlanner(planner, ev.seed, decode.greedy)
     result = Evaluation(best_of=g)
-    goal_top, edit_top = _TopScenes(int(ev.figures)), _TopScenes(int(ev.figures))
+    goal_top, edit_top = _TopScenes(ev.figures), _TopScenes(ev.figures)
     nb = len(BASELINES)
     with CandidateScoring(cfg.pdms) as scoring:
-        for batch in batched(samples, int(ev.batch_size)):
+        for batch in batched(samples, ev.batch_size):
             plans = runner.plan(runner.encode(batch), decode)
             drafted, final = plans.drafted_tokens[:, :, 0], plans.final_tokens[:, :, 0]  # (B, G, 16)
             drafts, finals = runner.poses(drafted), runner.poses(final)
@@ -181,17 +176,6 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
                 progress(len(batch))
     result.goal_figures, result.edit_figures = goal_top.scenes(), edit_top.scenes()
     return result
-
-
-def check_eval_settings(cfg: Config) -> None:
-    if cfg.eval.bootstrap_resamples < 0:
-        raise ValueError(f"eval.bootstrap_resamples: expected >= 0 (0 = no intervals), got "
-                         f"{cfg.eval.bootstrap_resamples}")
-    if cfg.eval.batch_size < 1:
-        raise ValueError(f"eval.batch_size: expected >= 1 scenes, got {cfg.eval.batch_size}")
-    if cfg.pdms.processes <= 1 and cfg.eval.batch_size > cfg.pdms.scene_cache_size:
-        raise ValueError(f"eval.batch_size ({cfg.eval.batch_size}): expected <= pdms.scene_cache_size "
-                         f"({cfg.pdms.scene_cache_size}), or each scene's PDM-Closed rollout is computed twice")
 
 
 def difference_key(method: str, baseline: str) -> str:

@@ -22,10 +22,9 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from pipeline.config import Config
-from pipeline.decode.draft import DRAFT_POSITIONS
 from pipeline.evaluation import figures as viz
 from pipeline.evaluation.compare import SCENES
-from pipeline.evaluation.evaluate import SWEEPS, evaluate, table
+from pipeline.evaluation.evaluate import evaluate, table
 from pipeline.evaluation.sweeps import sweep_draft_edit, sweep_goals
 from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.model.planner import Planner
@@ -43,18 +42,6 @@ class Report:
     files: list[Path] = field(default_factory=list)  # everything written, for MLflow
 
 
-def sweeps_to_run(ev) -> tuple[str, ...]:
-    """The sweeps eval.sweep names, with their settings checked before any work starts."""
-    if ev.sweep not in SWEEPS:
-        raise ValueError(f"eval.sweep: expected one of {SWEEPS}, got '{ev.sweep}'")
-    names = ("draft_edit", "goals") if ev.sweep == "all" else () if ev.sweep == "none" else (ev.sweep,)
-    if "draft_edit" in names and not 1 <= ev.sweep_steps <= DRAFT_POSITIONS:
-        raise ValueError(f"eval.sweep_steps: expected 1 ... {DRAFT_POSITIONS}, got {ev.sweep_steps}")
-    if "goals" in names and (not ev.sweep_radii or min(ev.sweep_radii) < 0):
-        raise ValueError(f"eval.sweep_radii: expected NMS radii >= 0 m, got {list(ev.sweep_radii)}")
-    return names
-
-
 def write_csv(path: Path, rows: list[dict]) -> None:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
@@ -68,10 +55,10 @@ def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg
     """Evaluate, sweep and write everything under cfg.eval.out. `samples(n)` yields the first n test samples
     (0: all; see first_samples); `progress(n)` is told each time the evaluation has scored n more."""
     ev, out = cfg.eval, Path(cfg.eval.out)
-    sweeps = sweeps_to_run(ev)
-    result = evaluate(planner, samples(int(ev.max_samples)), cfg, progress)
-    summary = result.summary(int(ev.bootstrap_resamples), int(ev.seed))
-    report = Report(summary, table(summary, ev.label, int(ev.best_of)))
+    sweeps = ev.sweeps
+    result = evaluate(planner, samples(ev.max_samples), cfg, progress)
+    summary = result.summary(ev.bootstrap_resamples, ev.seed)
+    report = Report(summary, table(summary, ev.label, ev.best_of))
     atomic_write_json(out / "metrics.json", summary)
     atomic_write_bytes(out / "table.md", report.table.encode())
     write_csv(out / SCENES, result.scene_rows())
@@ -89,7 +76,7 @@ def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg
         viz.save_figure(viz.scene_grid(scenes, panel, title), out / name)
         report.files.append(out / name)
 
-    n_sweep = int(ev.sweep_samples) or int(ev.max_samples)
+    n_sweep = ev.sweep_samples or ev.max_samples
     for name in SWEEP_FILES:
         csv_path, png_path = (out / p for p in SWEEP_FILES[name])
         if name not in sweeps:  # a previous run's sweep would pass for this one's
@@ -97,10 +84,10 @@ def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg
             png_path.unlink(missing_ok=True)
             continue
         if name == "draft_edit":
-            rows = sweep_draft_edit(planner, samples(n_sweep), cfg, int(ev.sweep_steps))
+            rows = sweep_draft_edit(planner, samples(n_sweep), cfg, ev.sweep_steps)
             fig = viz.sweep_draft_edit_figure(rows)
         else:
-            rows = sweep_goals(planner, samples(n_sweep), cfg, list(ev.sweep_radii), int(ev.best_of))
+            rows = sweep_goals(planner, samples(n_sweep), cfg, list(ev.sweep_radii), ev.best_of)
             fig = viz.sweep_goals_figure(rows)
         write_csv(csv_path, rows)
         viz.save_figure(fig, png_path)
@@ -111,6 +98,4 @@ def run_report(planner: Planner, samples: Callable[[int], Iterable[Sample]], cfg
 
 def first_samples(source: Callable[[], Iterable[Sample]], stride: int = 1) -> Callable[[int], Iterable[Sample]]:
     """n -> the first n of every stride-th sample of a fresh pass over source() (0: all of them)."""
-    if stride < 1:
-        raise ValueError(f"eval.stride: expected >= 1, got {stride}")
     return lambda n: itertools.islice(itertools.islice(source(), 0, None, stride), n or None)

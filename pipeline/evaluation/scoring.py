@@ -28,7 +28,7 @@ class CandidateScoring:
     """PDMS of per-scene candidates, in this process or over pdms.processes worker processes."""
 
     def __init__(self, cfg: PDMSConfig):
-        processes = int(cfg.processes)
+        processes = cfg.processes
         self._pool = ScoringPool(processes, cfg) if processes > 1 else None
         self._scorer = Scorer(cfg)
 

@@ -3,14 +3,15 @@ best-of-N PDMS against N_g and the NMS radius."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Iterable, Sequence
 
 import numpy as np
 import torch
 
-from pipeline.config import Config, decode_config
+from pipeline.config import Config
 from pipeline.evaluation.baselines import METRICS
-from pipeline.evaluation.evaluate import ScenePlanner, batched, check_eval_settings, pick
+from pipeline.evaluation.evaluate import ScenePlanner, batched, pick
 from pipeline.evaluation.scoring import CandidateScoring
 from pipeline.model.planner import Planner
 from pipeline.scene import Sample
@@ -35,16 +36,15 @@ def sweep_draft_edit(planner: Planner, samples: Iterable[Sample], cfg: Config, m
     `edited_tokens`: the mean count of positions where the plan after K rounds differs from its draft."""
     if max_steps < 1:
         raise ValueError(f"eval.sweep_steps: expected >= 1, got {max_steps}")
-    check_eval_settings(cfg)
-    runner = ScenePlanner(planner, int(cfg.eval.seed), bool(cfg.decode.greedy))
+    runner = ScenePlanner(planner, cfg.eval.seed, cfg.decode.greedy)
     sums, counts = {}, {}
     grid = [(s, k) for s in range(1, max_steps + 1) for k in range(max_steps + 1)]
     with CandidateScoring(cfg.pdms) as scoring:
-        for batch in batched(samples, int(cfg.eval.batch_size)):
+        for batch in batched(samples, cfg.eval.batch_size):
             cache = runner.encode(batch)
             states = []
             for s in range(1, max_steps + 1):
-                plans = runner.plan(cache, decode_config(cfg.decode, n_goals=1, s_draft=s, k_edit=max_steps))
+                plans = runner.plan(cache, dataclasses.replace(cfg.decode, n_goals=1, s_draft=s, k_edit=max_steps))
                 states.append(plans.rollout.states[:, s:])  # (B, K + 1, 16): after drafting, after each round
             states = torch.stack(states, dim=1)  # (B, S_draft values, K + 1, 16)
             edited = (states != states[:, :, :1]).sum(-1).flatten(1).cpu()  # (B, len(grid)) vs each one's draft
@@ -62,15 +62,14 @@ def sweep_goals(planner: Planner, samples: Iterable[Sample], cfg: Config, radii:
     when greedy: greedy NMS keeps in confidence order). `goals_valid`: the mean count of NMS survivors."""
     if max_goals < 1 or not radii:
         raise ValueError(f"sweep_goals: expected max_goals >= 1 and radii, got {max_goals}, {list(radii)}")
-    check_eval_settings(cfg)
-    runner = ScenePlanner(planner, int(cfg.eval.seed), bool(cfg.decode.greedy))
+    runner = ScenePlanner(planner, cfg.eval.seed, cfg.decode.greedy)
     sums, counts = {}, {}
     with CandidateScoring(cfg.pdms) as scoring:
-        for batch in batched(samples, int(cfg.eval.batch_size)):
+        for batch in batched(samples, cfg.eval.batch_size):
             cache = runner.encode(batch)
             finals, valids = [], []
             for r in radii:
-                plans = runner.plan(cache, decode_config(cfg.decode, n_goals=max_goals, nms_radius_m=float(r)))
+                plans = runner.plan(cache, dataclasses.replace(cfg.decode, n_goals=max_goals, nms_radius_m=float(r)))
                 finals.append(plans.final_tokens[:, :, 0])
                 valids.append(plans.goals.valid.cpu().numpy())
             scores = scoring.score(batch, runner.poses(torch.cat(finals, dim=1)))  # (B, len(radii) * max_goals)

@@ -1,6 +1,6 @@
 """The ReflectDrive-2 planner: camera/instruction/ego prompt, shared backbone, action head, goal posterior.
 
-    planner = build_planner(cfg)                       # or Planner(resolve_spec(cfg.model), tokenizer)
+    planner = build_planner(cfg)                       # or Planner(cfg.model.spec(), tokenizer)
     cache = planner.encode_prompt(inputs)              # once per scene
     goal = planner.goal_posterior(cache)               # (B, n_x, n_y)
     logits = planner.action_logits(cache, tokens, rows)  # (B', 16, V): many drafts per scene, one prompt pass
@@ -19,7 +19,7 @@ from pipeline.model.coordinates import CoordinateEmbedding, CoordinateHead
 from pipeline.model.inputs import EGO_FEATURES, PAD, ROUTE_FEATURES, WORDS, PlannerInputs, cameras_to_float
 from pipeline.model.kv import PromptCache
 from pipeline.model.route_aux import RouteAuxHead
-from pipeline.model.spec import ModelSpec, resolve_spec
+from pipeline.model.spec import ModelSpec
 from pipeline.model.vit import CameraEncoder
 from pipeline.scene import HISTORY_STEPS
 from pipeline.tokens import ACTION_TOKENS, TrajectoryTokenizer
@@ -167,7 +167,7 @@ def _init_weights(m: nn.Module) -> None:
 
 
 def build_planner(cfg: Config) -> Planner:
-    return Planner(resolve_spec(cfg.model), TrajectoryTokenizer(cfg.tokens))
+    return Planner(cfg.model.spec(), TrajectoryTokenizer(cfg.tokens))
 
 
 _COMPONENTS = (  # (component, parameter-name predicate), first match wins

@@ -98,7 +98,7 @@ class Scorer:
         limit = starting_lane_speed_limit(sample.map, scene.ego_state[:3], scene.ego)
         prepared = self.prepare_scene(scene, pdm_closed_reference(scene, limit, self._filters))
         self._cache[key] = prepared
-        while len(self._cache) > max(int(self.cfg.scene_cache_size), 1):
+        while len(self._cache) > max(self.cfg.scene_cache_size, 1):
             self._cache.popitem(last=False)
         return prepared
 

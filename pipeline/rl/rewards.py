@@ -19,9 +19,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 import ray
-from omegaconf import OmegaConf
 
-from pipeline.config import Config, PDMSConfig, RLConfig
+from pipeline.config import Config, RLConfig
 from pipeline.rl.ray_runtime import connect
 from pipeline.scene import FUTURE_STEPS, Sample
 
@@ -78,8 +77,7 @@ def default_scorer_factory(cfg: Config) -> Callable[[], Scorer]:
     """`pipeline.pdms.Scorer(cfg.pdms)`, built inside each actor."""
     from pipeline.pdms import Scorer as PDMScorer
 
-    pdms = cfg.pdms if isinstance(cfg.pdms, PDMSConfig) else OmegaConf.to_object(cfg.pdms)
-    return functools.partial(PDMScorer, pdms)
+    return functools.partial(PDMScorer, cfg.pdms)
 
 
 class RewardPool:
@@ -87,7 +85,6 @@ class RewardPool:
 
     def __init__(self, cfg: Config, scorer_factory: Callable[[], Scorer] | None = None):
         self._rl: RLConfig = cfg.rl
-        _check_settings(self._rl)
         self._factory = scorer_factory if scorer_factory is not None else default_scorer_factory(cfg)
         self._workers: list[ray.actor.ActorHandle] = []
         self._starting: set[int] = set()  # slots of replacement workers that have not answered yet
@@ -219,19 +216,6 @@ class RewardPool:
         if have < self._need_cpus():
             log.warning("reward workers need %g CPUs and the Ray cluster has %g now: they start only if it grows",
                         self._need_cpus(), have)
-
-
-def _check_settings(rl: RLConfig) -> None:
-    for name, ok, expected in [
-        ("reward_workers", rl.reward_workers >= 1, ">= 1"),
-        ("reward_worker_cpus", rl.reward_worker_cpus > 0, "> 0"),
-        ("reward_chunk_scenes", rl.reward_chunk_scenes >= 1, ">= 1"),
-        ("reward_timeout_s", rl.reward_timeout_s > 0, "> 0"),
-        ("reward_start_timeout_s", rl.reward_start_timeout_s > 0, "> 0"),
-        ("reward_max_retries", rl.reward_max_retries >= 0, ">= 0"),
-    ]:
-        if not ok:
-            raise ValueError(f"rl.{name}={getattr(rl, name)}: expected {expected}")
 
 
 def _prepared(index: int, sample: Sample, candidates: np.ndarray) -> tuple[Sample, np.ndarray]:

@@ -18,6 +18,7 @@ tokens that cannot change what it measures.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -25,7 +26,6 @@ import numpy as np
 import torch
 
 from pipeline.config import Config, DecodeConfig
-from pipeline.config import decode_config
 from pipeline.decode.plan import Plans, plan
 from pipeline.decode.policy import policy_log_probs
 from pipeline.decode.steps import Rollout, replay_log_probs
@@ -81,11 +81,7 @@ class Rollouts:
 
 def rollout_decode_config(cfg: Config) -> DecodeConfig:
     """cfg.decode with N_g = rl.n_goals and sampling at rl.temperature: the policy whose transitions RL credits."""
-    if cfg.rl.n_goals < 1 or cfg.rl.drafts_per_goal < 1:
-        raise ValueError(f"rl.n_goals / rl.drafts_per_goal: expected >= 1, got {cfg.rl.n_goals}, "
-                         f"{cfg.rl.drafts_per_goal}")
-    return decode_config(cfg.decode, n_goals=int(cfg.rl.n_goals), greedy=False,
-                         temperature=float(cfg.rl.temperature))
+    return dataclasses.replace(cfg.decode, n_goals=cfg.rl.n_goals, greedy=False, temperature=cfg.rl.temperature)
 
 
 def sample_rollouts(planner: Planner, samples: Sequence[Sample], cfg: Config,
@@ -94,7 +90,7 @@ def sample_rollouts(planner: Planner, samples: Sequence[Sample], cfg: Config,
     `generator` (on the planner's device) drives every sampled step; the same state gives the same rollouts."""
     device = next(planner.parameters()).device
     inputs = inputs_from_samples(samples, planner.spec).to(device)
-    plans = plan(planner, inputs, rollout_decode_config(cfg), drafts_per_goal=int(cfg.rl.drafts_per_goal),
+    plans = plan(planner, inputs, rollout_decode_config(cfg), drafts_per_goal=cfg.rl.drafts_per_goal,
                  generator=generator)
     return Rollouts(tuple(samples), inputs, plans)
 

@@ -31,6 +31,7 @@ evaluations to MLflow.
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import csv
 import io
 import itertools
@@ -43,7 +44,6 @@ from typing import Iterator, Protocol
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from data_prep import shards
@@ -116,16 +116,16 @@ def rl_step(policy: Planner, reference: Planner | None, optimizer: torch.optim.O
     ref_log_prob = None
     if reference is not None:
         with torch.no_grad():
-            ref_log_prob = transition_log_probs(reference, rollouts, bool(rl.credit_goal))
+            ref_log_prob = transition_log_probs(reference, rollouts, rl.credit_goal)
     t2 = time.perf_counter()
     scores = rewards_of(pending.result(), rollouts)
     t3 = time.perf_counter()
 
     record = rollouts.record
     reward = torch.as_tensor(scores["pdms"], dtype=torch.float32, device=record.states.device)
-    changed, phases = rollouts.transitions(bool(rl.credit_goal))
-    credit = credited_transitions(changed, phases, bool(rl.credit_edit))
-    advantages = transition_advantages(reward, rollouts, phases, str(rl.baseline))
+    changed, phases = rollouts.transitions(rl.credit_goal)
+    credit = credited_transitions(changed, phases, rl.credit_edit)
+    advantages = transition_advantages(reward, rollouts, phases, rl.baseline)
     inner = optimise(policy, optimizer, rollouts, advantages, credit, ref_log_prob, cfg)
     t4 = time.perf_counter()
 
@@ -178,18 +178,18 @@ def optimise(policy: Planner, optimizer: torch.optim.Optimizer, rollouts: Rollou
     rl = cfg.rl
     params = [p for p in policy.parameters() if p.requires_grad]
     old_log_prob, inner = None, []
-    for _ in range(int(rl.inner_steps)):
-        log_prob = transition_log_probs(policy, rollouts, bool(rl.credit_goal))
+    for _ in range(rl.inner_steps):
+        log_prob = transition_log_probs(policy, rollouts, rl.credit_goal)
         if old_log_prob is None:
             old_log_prob = log_prob.detach()
             recorded = rollouts.record.log_probs  # the decoder's steps: the last S transitions
             replay_error = float((old_log_prob[:, -recorded.shape[1]:] - recorded).abs().max())
-        terms = clipped_objective(log_prob, old_log_prob, advantages, credit, float(rl.clip_eps), ref_log_prob,
-                                  float(rl.lambda_kl))
+        terms = clipped_objective(log_prob, old_log_prob, advantages, credit, rl.clip_eps, ref_log_prob,
+                                  rl.lambda_kl)
         optimizer.zero_grad(set_to_none=True)
         terms.loss.backward()
         if rl.grad_clip > 0:
-            norm = torch.nn.utils.clip_grad_norm_(params, float(rl.grad_clip))
+            norm = torch.nn.utils.clip_grad_norm_(params, rl.grad_clip)
         else:
             norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
         optimizer.step()
@@ -203,9 +203,9 @@ def optimise(policy: Planner, optimizer: torch.optim.Optimizer, rollouts: Rollou
 def test_split_pdms(planner: Planner, cfg: Config) -> dict:
     """The evaluation stage's summary (means x100 per method) on the first rl.eval_samples test scenes (0: all),
     greedy decode with eval.best_of goals, no figures."""
-    n = int(cfg.rl.eval_samples)
+    n = cfg.rl.eval_samples
     samples = itertools.islice(shards.read_samples(cfg.data.out, "test"), n or None)
-    eval_cfg = OmegaConf.merge(cfg, {"eval": {"figures": 0}})
+    eval_cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, figures=0))
     return evaluate(planner, samples, eval_cfg).summary()
 
 
@@ -256,21 +256,6 @@ def write_curve(path: Path, history: list[dict]) -> None:
 # --- the run ---------------------------------------------------------------------------------------------------
 
 
-def check_settings(cfg: Config) -> None:
-    rl = cfg.rl
-    for name, ok, expected in [
-        ("steps", rl.steps >= 0, ">= 0"), ("scenes_per_step", rl.scenes_per_step >= 1, ">= 1"),
-        ("inner_steps", rl.inner_steps >= 1, ">= 1"), ("lr", rl.lr > 0, "> 0"),
-        ("clip_eps", rl.clip_eps > 0, "> 0"), ("lambda_kl", rl.lambda_kl >= 0, ">= 0"),
-        ("grad_clip", rl.grad_clip >= 0, ">= 0"), ("weight_decay", rl.weight_decay >= 0, ">= 0"),
-        ("checkpoint_every", rl.checkpoint_every >= 1, ">= 1"), ("eval_samples", rl.eval_samples >= 0, ">= 0"),
-        ("shuffle_buffer", rl.shuffle_buffer >= 1, ">= 1"), ("torch_threads", rl.torch_threads >= 0, ">= 0"),
-        ("baseline", rl.baseline in BASELINES, f"one of {BASELINES}"),
-    ]:
-        if not ok:
-            raise ValueError(f"rl.{name}={getattr(rl, name)}: expected {expected}")
-
-
 def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = False) -> dict:
     """Run (or resume) the RL stage; -> the summary written to rl.out/metrics.json. `rewards` replaces the
     RewardPool of cfg.rl's Ray workers (tests, in-process scoring)."""
@@ -279,7 +264,6 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
     from pipeline.rl.rewards import RewardPool
     from pipeline.tracking import start_run
 
-    check_settings(cfg)
     rl, out = cfg.rl, Path(cfg.rl.out)
     device = resolve_device(rl.device)
     resume = resume_path(cfg)
@@ -291,7 +275,7 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
     reference = None
     if rl.lambda_kl > 0:
         reference = load_planner(sft_path, map_location=device)[0].requires_grad_(False)
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=float(rl.lr), weight_decay=float(rl.weight_decay))
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=rl.lr, weight_decay=rl.weight_decay)
     if resume:
         optimizer.load_state_dict(state["optimizer"])
     start, history = int(state.get("step", 0)), list(state.get("history", []))
@@ -311,13 +295,13 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
                                 {"step": step, "history": history, "test_before": test_before,
                                  "reference": str(sft_path), "settings": resume_settings(cfg)})
 
-            scenes = train_scenes(cfg.data.out, int(rl.seed), int(rl.shuffle_buffer), start * rl.scenes_per_step)
-            steps = range(start, int(rl.steps))
+            scenes = train_scenes(cfg.data.out, rl.seed, rl.shuffle_buffer, start * rl.scenes_per_step)
+            steps = range(start, rl.steps)
             bar = tqdm(steps, desc="rl", unit="step", file=sys.stderr, disable=not progress)
             for step in bar:
-                samples = list(itertools.islice(scenes, int(rl.scenes_per_step)))
+                samples = list(itertools.islice(scenes, rl.scenes_per_step))
                 metrics = rl_step(policy, reference, optimizer, samples, cfg, pool, background,
-                                  step_generator(int(rl.seed), step, device))
+                                  step_generator(rl.seed, step, device))
                 history.append(metrics)
                 mlflow.log_metrics(metrics, step=step + 1)
                 bar.set_postfix(reward=f"{metrics['reward_mean']:.3f}", kl=f"{metrics['kl']:.4f}")
@@ -326,7 +310,7 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
             if start == rl.steps:  # nothing left to run: the checkpoint stays what it was
                 save(start)
             test_after = test_split_pdms(policy, cfg)
-            mlflow.log_metrics(_test_metrics(test_after, "after"), step=int(rl.steps))
+            mlflow.log_metrics(_test_metrics(test_after, "after"), step=rl.steps)
             summary = run_summary(cfg, history, test_before, test_after)
             atomic_write_json(out / "metrics.json", summary)
             write_curve(out / "steps.csv", history)
@@ -340,18 +324,18 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
 
 def run_summary(cfg: Config, history: list[dict], before: dict, after: dict) -> dict:
     rl = cfg.rl
-    group = int(rl.n_goals) * int(rl.drafts_per_goal)
+    group = rl.n_goals * rl.drafts_per_goal
     tail = history[-max(1, len(history) // 4):] if history else []
     mean = lambda key, rows: float(np.mean([h[key] for h in rows])) if rows else math.nan  # noqa: E731
     step_s = sum(h["time_step_s"] for h in history)
     return {
         "steps": len(history),
-        "rollouts": len(history) * int(rl.scenes_per_step) * group,
+        "rollouts": len(history) * rl.scenes_per_step * group,
         "reward_mean_first_step": history[0]["reward_mean"] if history else math.nan,
         "reward_mean_last_quarter": mean("reward_mean", tail),
         "kl_last_quarter": mean("kl", tail),
         "clip_fraction_mean": mean("clip_fraction", history),
-        "rollouts_per_s": len(history) * int(rl.scenes_per_step) * group / step_s if step_s else math.nan,
+        "rollouts_per_s": len(history) * rl.scenes_per_step * group / step_s if step_s else math.nan,
         "reward_wait_share": sum(h["time_reward_wait_s"] for h in history) / step_s if step_s else math.nan,
         "test_samples": after["samples"],
         "test_before": {k: v for k, v in before.items() if isinstance(v, dict)},
@@ -362,6 +346,6 @@ def run_summary(cfg: Config, history: list[dict], before: dict, after: dict) -> 
 def trainer_threads(cfg: Config) -> int:
     """rl.torch_threads, or the CPUs of this process that the local reward workers leave free (at least 1)."""
     if cfg.rl.torch_threads:
-        return int(cfg.rl.torch_threads)
+        return cfg.rl.torch_threads
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     return max(1, cpus - math.ceil(cfg.rl.reward_workers * cfg.rl.reward_worker_cpus))

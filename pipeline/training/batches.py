@@ -23,7 +23,6 @@ from pipeline.config import Config
 from pipeline.errors import ConfigError
 from pipeline.losses import SupervisedTargets, TargetBuilder
 from pipeline.model.inputs import PlannerInputs, inputs_from_samples
-from pipeline.model.spec import resolve_spec
 from pipeline.scene import Sample
 from pipeline.training.mirror import mirror_some, symmetric_rig
 from pipeline.tokens import TrajectoryTokenizer
@@ -53,7 +52,7 @@ class BatchCollator:
     workers, where the per-sample rasterisation is spread out."""
 
     def __init__(self, cfg: Config):
-        self.spec = resolve_spec(cfg.model)
+        self.spec = cfg.model.spec()
         self.targets = TargetBuilder(TrajectoryTokenizer(cfg.tokens), cfg.loss, self.spec.route_aux_points,
                                      self.spec.route_spacing)
 
@@ -70,8 +69,6 @@ class TrainBatches(IterableDataset):
     """Endless shuffled batches of the train split for this rank, starting at batch `start_step`."""
 
     def __init__(self, cfg: Config, location: str, start_step: int = 0):
-        if cfg.train.batch_size < 1:
-            raise ValueError(f"train.batch_size: expected a positive count, got {cfg.train.batch_size}")
         self.location, self.start_step = location, start_step
         self.batch_size, self.shuffle_buffer, self.seed = cfg.train.batch_size, cfg.train.shuffle_buffer, cfg.train.seed
         self.collate = BatchCollator(cfg)

@@ -4,7 +4,6 @@ MLflow run id, the data folder and its manifest's content hash) and the checkpoi
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from pipeline.model.checkpoint import read_checkpoint
 

@@ -32,8 +32,6 @@ class SFTDataModule(L.LightningDataModule):
 
     def setup(self, stage: str) -> None:
         workers, world = self.cfg.train.num_workers, self._world()
-        if workers < 0:
-            raise ConfigError(f"train.num_workers: expected >= 0, got {workers}")
         if stage == "fit":
             train, _ = shard_urls(self.location, "train")
             need = world * max(1, workers)

@@ -19,7 +19,7 @@ import torch
 from lightning.pytorch.utilities import rank_zero_warn
 
 from data_prep.shards import read_manifest
-from pipeline.config import Config, TrainConfig, flat_params, to_dict
+from pipeline.config import Config, flat_params, to_dict
 from pipeline.errors import ConfigError
 from pipeline.io import atomic_write_json
 from pipeline.training.callbacks import LossCurve, RunRecord, StepCheckpoints
@@ -42,22 +42,6 @@ class SFTResult:
     checkpoint: Path  # out/last.ckpt
     metrics: dict  # as written to out/metrics.json
     steps: int
-
-
-def check_train_config(t: TrainConfig) -> None:
-    positive = {"max_steps": t.max_steps, "batch_size": t.batch_size, "lr": t.lr, "log_every": t.log_every,
-                "num_nodes": t.num_nodes}
-    for name, value in positive.items():
-        if not value > 0:
-            raise ConfigError(f"train.{name}: expected a positive value, got {value}")
-    for name in ("warmup_steps", "checkpoint_every", "val_every", "val_batches", "num_workers", "torch_threads",
-                 "weight_decay", "gradient_clip_val", "shuffle_buffer"):
-        if getattr(t, name) < 0:
-            raise ConfigError(f"train.{name}: expected >= 0, got {getattr(t, name)}")
-    if not 0.0 <= t.min_lr_ratio <= 1.0:
-        raise ConfigError(f"train.min_lr_ratio: expected a fraction in [0, 1], got {t.min_lr_ratio}")
-    if not 0.0 <= t.mirror_prob <= 1.0:
-        raise ConfigError(f"train.mirror_prob: expected a probability in [0, 1], got {t.mirror_prob}")
 
 
 def resume_path(cfg: Config) -> Path | None:
@@ -109,7 +93,6 @@ def train_sft(cfg: Config, *, tracking: bool = True, callbacks: Sequence[L.Callb
     """Train (or resume), validate on the whole test split, write out/metrics.json and out/loss_curve.csv.
     With `tracking`, everything goes to MLflow too. `callbacks` are added after the run's own. A test metric
     without any data (NaN: e.g. the field loss when no test sample has drivable area on the grid) is left out."""
-    check_train_config(cfg.train)
     out = Path(cfg.train.out)
     manifest = read_manifest(cfg.data.out)
     data = {"location": cfg.data.out, "content_hash": manifest["content_hash"]}
