@@ -30,6 +30,7 @@ from pipeline.config import load_config
 from pipeline.decode.goals import propose_goals
 from pipeline.decode.plan import plan_cached
 from pipeline.decode.policy import Sampling
+from pipeline.decode.protocol import goal_log_posterior
 from pipeline.deploy import OnnxPlanner, export_onnx
 from pipeline.deploy.graphs import example_inputs
 from pipeline.io import atomic_write_json
@@ -65,7 +66,7 @@ def measure(planner, inputs, cfg, frames: int, warmup: int) -> dict:
                 planner.tokenizer.to_poses(plans.final_tokens)
 
             def goals() -> None:
-                propose_goals(planner.goal_log_posterior(cache), planner.tokenizer, n_goals, decode.top_k,
+                propose_goals(goal_log_posterior(planner, cache), planner.tokenizer, n_goals, decode.top_k,
                               decode.nms_radius_m, Sampling())
 
             total = timed_ms(frame, frames, warmup)

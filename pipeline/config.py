@@ -54,6 +54,7 @@ def _choices(name: str, values: tuple[str, ...]) -> type[enum.StrEnum]:
 OnError = _choices("OnError", ("skip", "raise"))
 ModelSize = _choices("ModelSize", (*PRESETS, "custom"))
 Schedule = _choices("Schedule", ("draft_edit", "asd"))
+FULL, LITE = FRAME_KINDS = ("full", "lite")  # the frames a schedule runs: draft_edit only full ones, asd both
 Sweep = _choices("Sweep", ("none", "draft_edit", "goals", "all"))
 Baseline = _choices("Baseline", ("goal", "group"))
 

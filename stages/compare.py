@@ -1,10 +1,11 @@
 """Not a DVC stage: compare two evaluations of the same test scenes, scene by scene.
 
     python -m stages.compare outputs/evaluate_sft outputs/evaluate_rl [resamples=2000] [seed=0] [metric=pdms]
-                             [out=comparison.json]
+                             [frames=all|full|lite] [out=comparison.json]
 
 Prints, for each planner row both runs have, run A's and run B's mean and the mean paired difference B - A with
-its 95% interval from a cluster bootstrap over egos (pipeline.compare); `out=` also writes them as JSON.
+its 95% interval from a cluster bootstrap over egos (pipeline.evaluation.compare); `frames=lite` keeps the scenes
+that run B (decode.schedule=asd) planned as lite frames; `out=` also writes the rows as JSON.
 """
 
 from __future__ import annotations
@@ -12,13 +13,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from pipeline.evaluation.compare import baselines_agree, compare, read_scenes
+from pipeline.evaluation.compare import baselines_agree, compare, read_scenes, restrict_frames
 from pipeline.io import atomic_write_json
 from stages.common import exit_on
 
-USAGE = ("usage: python -m stages.compare EVAL_A EVAL_B [resamples=2000] [seed=0] [metric=pdms] [out=FILE]\n"
+USAGE = ("usage: python -m stages.compare EVAL_A EVAL_B [resamples=2000] [seed=0] [metric=pdms] [frames=all]"
+         " [out=FILE]\n"
          "  EVAL_A, EVAL_B: eval.out folders (or their scenes.csv) of two runs of stages.evaluate")
-OPTIONS = {"resamples": "2000", "seed": "0", "metric": "pdms", "out": ""}
+OPTIONS = {"resamples": "2000", "seed": "0", "metric": "pdms", "frames": "all", "out": ""}
 
 
 def _parse(args: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -48,6 +50,7 @@ def main(argv: list[str] | None = None) -> None:
         (path_a, path_b), options = _parse(args)
         a, b = read_scenes(path_a), read_scenes(path_b)
         metric = options["metric"]
+        a, b = restrict_frames(a, b, options["frames"])
         result = compare(a, b, int(options["resamples"]), int(options["seed"]), metric)
     print(f"A = {a.path}\nB = {b.path}\n{len(a.keys)} scenes, {next(iter(result.values())).clusters} egos; "
           f"{metric} x100\n")
@@ -63,6 +66,7 @@ def main(argv: list[str] | None = None) -> None:
               "rows were not judged by the same rules", file=sys.stderr)
     if options["out"]:
         atomic_write_json(Path(options["out"]), {"a": str(a.path), "b": str(b.path), "metric": metric,
+                                                 "frames": options["frames"],
                                                  "scenes": len(a.keys), "rows": summary})
 
 

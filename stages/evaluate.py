@@ -16,7 +16,7 @@ import time
 from tqdm import tqdm
 
 from data_prep import shards
-from pipeline.config import Config
+from pipeline.config import Config, flat_params
 from pipeline.devices import resolve_device
 from pipeline.evaluation.report import Report, first_samples, run_report
 from stages.common import exit_on, parse_args
@@ -27,9 +27,7 @@ def _log_run(cfg: Config, report: Report, seconds: float) -> None:
 
     from pipeline.tracking import start_run
 
-    metrics = {f"{method}.{m}": v for method, per in report.summary.items() if isinstance(per, dict)
-               for m, v in per.items()}
-    metrics.update({k: v for k, v in report.summary.items() if not isinstance(v, dict)})
+    metrics = flat_params(report.summary)  # method.metric, lite_frames.method.metric, frames.lite, ...
     with start_run(cfg, "evaluate", tags={"checkpoint": cfg.eval.checkpoint, "data": cfg.data.out}):
         mlflow.log_metrics({**metrics, "seconds": seconds})
         for name, rows in report.sweeps.items():

@@ -17,6 +17,7 @@ import torch
 
 from pipeline.errors import DataError
 from pipeline.devices import resolve_device
+from pipeline.rl.rollout import rollout_decode_config
 from pipeline.rl.train import train, trainer_threads
 from stages.common import exit_on, parse_args
 
@@ -26,6 +27,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
     with exit_on((ValueError, RuntimeError), 2):
         resolve_device(cfg.rl.device)
+        rollout_decode_config(cfg)
     torch.set_num_threads(trainer_threads(cfg))
     start = time.perf_counter()
     with exit_on((DataError, FileNotFoundError), 1):

@@ -10,8 +10,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from pipeline.decode.asd import carry_plan, lite_frames, lite_plan, lite_tokens, previous_frames
-from pipeline.pdms.synthetic import straight_road
+from pipeline.decode.asd import carry_plan, lite_plan, lite_tokens
 from pipeline.tokens import GOAL_POSITIONS
 from tests.factories import GREEDY, random_inputs, small_planner
 
@@ -41,7 +40,7 @@ def test_the_lite_step_commits_the_goal_first_and_leaves_it_to_autoedit_untouche
     planner = small_planner()
     cache = planner.encode_prompt(random_inputs(planner, 5))
     carried = torch.rand(5, 7, 2) * torch.tensor([6.0, 2.0]) + torch.tensor([-1.0, -1.0])
-    rollout = lite_plan(planner, cache, carried, GREEDY, k_edit=2)
+    rollout = lite_plan(planner, cache, carried, replace(GREEDY, lite_k_edit=2))
     assert rollout.phases == ("draft", "edit", "edit")
     start, after_draft, final = rollout.states[:, 0], rollout.states[:, 1], rollout.final
     goal = list(GOAL_POSITIONS)
@@ -55,25 +54,11 @@ def test_a_lite_step_with_a_sure_model_keeps_the_carried_plan():
     planner = small_planner()
     cache = planner.encode_prompt(random_inputs(planner, 3))
     carried = torch.rand(3, 7, 2)
-    sure = replace(GREEDY, edit_threshold=0.0)  # nothing is low-confidence: AutoEdit commits nothing
-    rollout = lite_plan(planner, cache, carried, sure, k_edit=2)
+    sure = replace(GREEDY, edit_threshold=0.0, lite_k_edit=2)  # nothing is low-confidence: AutoEdit commits nothing
+    rollout = lite_plan(planner, cache, carried, sure)
     assert torch.equal(rollout.final[:, :14], lite_tokens(planner.tokenizer, carried)[:, :14])
     with pytest.raises(ValueError, match="eval"):
         lite_plan(small_planner().train(), cache, carried, GREEDY)
-
-
-def _frame(log: str, ego: str, t0: float):
-    s = straight_road(5.0, ())
-    return replace(s, meta={**s.meta, "log": log, "ego_id": ego, "t0": t0})
-
-
-def test_previous_frames_and_the_alternation_follow_each_egos_stream_in_any_order():
-    frames = [_frame("a", "1", 2.0), _frame("a", "1", 1.0), _frame("a", "1", 1.5), _frame("a", "2", 1.5),
-              _frame("b", "1", 1.5), _frame("a", "1", 3.0), _frame("a", "1", 2.5), _frame("a", "2", 2.0)]
-    previous = previous_frames(frames)
-    assert previous == [2, None, 1, None, None, 6, 0, 3]
-    # ego a/1: 1.0 full, 1.5 lite, 2.0 full, 2.5 lite, 3.0 full; a/2: 1.5 full, 2.0 lite; b/1: full
-    assert lite_frames(previous) == [False, False, True, False, False, False, True, True]
 
 
 def test_a_plan_on_a_circle_carried_one_step_is_the_same_circle_seen_from_half_a_second_on():

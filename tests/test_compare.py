@@ -8,21 +8,23 @@ import numpy as np
 import pytest
 
 from pipeline.evaluation.baselines import METRICS
-from pipeline.evaluation.compare import baselines_agree, compare, read_scenes
+from pipeline.evaluation.compare import baselines_agree, compare, read_scenes, restrict_frames
 from stages import compare as compare_cli
 
 METHODS = ("human", "constant_velocity", "pdm_closed", "draft", "autoedit")
 
 
-def write_scenes(path, keys, groups, scores, baseline=0.5):
-    """scenes.csv with every metric of a planner row set to scores[method][i], every baseline's to `baseline`."""
+def write_scenes(path, keys, groups, scores, baseline=0.5, frames=None):
+    """scenes.csv with every metric of a planner row set to scores[method][i], every baseline's to `baseline`;
+    with `frames`, each scene's frame kind (older files have no such column)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["key", "group", *(f"{m}.{x}" for m in METHODS for x in METRICS), "goals_valid"])
+        kinds = ["frame"] if frames else []
+        writer.writerow(["key", "group", *kinds, *(f"{m}.{x}" for m in METHODS for x in METRICS), "goals_valid"])
         for i, (key, group) in enumerate(zip(keys, groups)):
             values = [scores[m][i] if m in scores else baseline for m in METHODS for _ in METRICS]
-            writer.writerow([key, group, *values, 6])
+            writer.writerow([key, group, *([frames[i]] if frames else []), *values, 6])
     return path
 
 
@@ -42,6 +44,22 @@ def test_a_constant_gain_is_a_point_interval_whatever_the_row_order(tmp_path):
     assert result["draft"].low == pytest.approx(0.1) and result["draft"].high == pytest.approx(0.1)
     assert result["autoedit"].mean == pytest.approx(0.0) and result["autoedit"].high == pytest.approx(0.0)
     assert baselines_agree(read_scenes(a), read_scenes(b))
+
+
+def test_frames_keeps_the_scenes_run_b_planned_as_that_kind(tmp_path):
+    a = write_scenes(tmp_path / "a/scenes.csv", KEYS, GROUPS, {"draft": [0.2, 0.4, 0.6, 0.8]})
+    b = write_scenes(tmp_path / "b/scenes.csv", KEYS, GROUPS, {"draft": [0.2, 0.1, 0.6, 0.5]},
+                     frames=["full", "lite", "full", "lite"])
+    assert read_scenes(a).frames == ["full"] * 4
+    lite_a, lite_b = restrict_frames(read_scenes(a), read_scenes(b), "lite")
+    assert lite_a.keys == lite_b.keys == ["s1", "s3"] and lite_b.frames == ["lite", "lite"]
+    result = compare(lite_a, lite_b, resamples=100)
+    assert result["draft"].mean == pytest.approx(-0.3) and result["draft"].clusters == 2
+    assert compare(*restrict_frames(read_scenes(a), read_scenes(b), "full"), resamples=100)["draft"].mean == 0.0
+    with pytest.raises(ValueError, match="no lite frames"):
+        restrict_frames(read_scenes(b), read_scenes(a), "lite")
+    with pytest.raises(ValueError, match="frames: expected all or one of"):
+        restrict_frames(read_scenes(a), read_scenes(b), "half")
 
 
 def test_two_clusters_hand_case(tmp_path):

@@ -13,6 +13,7 @@ import torch
 
 from pipeline.config import DecodeConfig
 from pipeline.decode.plan import plan
+from pipeline.decode.protocol import goal_log_posterior
 from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
 from pipeline.deploy.graphs import example_inputs
 from pipeline.model.planner import Planner
@@ -55,7 +56,8 @@ def test_graphs_give_the_planners_kv_and_logits_for_any_batch_and_row_map(export
             assert torch.equal(torch.isfinite(logits), torch.isfinite(want))  # -inf off each position's axis
             finite = torch.isfinite(want)
             torch.testing.assert_close(logits[finite], want[finite], atol=1e-4, rtol=1e-4)
-            torch.testing.assert_close(runtime.goal_posterior(got), planner.goal_posterior(ref), atol=1e-5, rtol=1e-3)
+            torch.testing.assert_close(goal_log_posterior(runtime, got).exp(), goal_log_posterior(planner, ref).exp(),
+                                       atol=1e-5, rtol=1e-3)
 
 
 def test_plans_through_onnxruntime_equal_the_torch_plans(exported):
@@ -82,7 +84,10 @@ def test_parity_report_measures_the_gap_and_sees_a_mismatch(exported):
     assert report["scenes"] == 3 and report["n_goals"] == 3 and report["same_vocabulary_support"]
     assert report["action_logits_max_abs_diff"] < 1e-4 and report["prompt_kv_max_abs_diff"] < 1e-4
     assert report["final_tokens_equal"] == report["drafted_tokens_equal"] == report["goals_equal"] == 1.0
-    assert report["final_waypoint_max_diff_m"] == 0.0
+    assert report["final_waypoint_max_diff_m"] == 0.0 and "lite_final_tokens_equal" not in report
+    asd = parity_report(planner, OnnxPlanner.load(out, planner.spec, planner.tokenizer), inputs,
+                        replace(DECODE, schedule="asd"))
+    assert asd["schedule"] == "asd" and asd["lite_final_tokens_equal"] == 1.0
     shifted = _Shifted.load(out, planner.spec, planner.tokenizer)
     bad = parity_report(planner, shifted, inputs, DECODE)
     assert bad["action_logits_max_abs_diff"] == pytest.approx(0.5, abs=1e-4)

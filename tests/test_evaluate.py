@@ -127,6 +127,23 @@ def test_report_rejects_bad_sweep_settings_before_any_work(tmp_path):
         run_report(small_planner(), first_samples(lambda: iter(scenes(1))), config(tmp_path, bootstrap_resamples=-1))
 
 
+def test_asd_runs_every_second_frame_of_a_stream_lite_and_reports_those_frames_apart(tmp_path):
+    stream = [replace(s, meta={**s.meta, "log": "one", "ego_id": "7", "t0": 0.5 * k})
+              for k, s in enumerate(scenes(4))]
+    cfg = config(tmp_path)
+    asd = evaluate(small_planner(), stream, replace(cfg, decode=replace(cfg.decode, schedule="asd")))
+    full = evaluate(small_planner(), stream, cfg)
+    assert asd.frames == ["full", "lite", "full", "lite"] and full.frames == ["full"] * 4
+    assert [r["frame"] for r in asd.scene_rows()] == asd.frames
+    summary = asd.summary()
+    assert summary["frames"] == {"full": 2, "lite": 2} and "lite_frames" not in full.summary()
+    lite_pdms = [r["autoedit"]["pdms"] for r, kind in zip(asd.rows, asd.frames) if kind == "lite"]
+    assert summary["lite_frames"]["autoedit"]["pdms"] == pytest.approx(100 * np.mean(lite_pdms))
+    assert asd.rows[0] == full.rows[0] and asd.rows[2]["human"] == full.rows[2]["human"]  # full frames alike
+    assert asd.goals_valid[1::2] == [1, 1]  # a lite frame has its one plan
+    assert "The 2 lite frames of 4" in table(summary, "SFT", 3)
+
+
 def test_first_samples_takes_every_stride_th_sample():
     take = first_samples(lambda: iter(range(10)), stride=3)
     assert list(take(0)) == [0, 3, 6, 9] and list(take(2)) == [0, 3]

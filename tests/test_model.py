@@ -16,6 +16,7 @@ from pipeline.model.inputs import (
 from pipeline.model.planner import Planner, build_planner, parameter_counts
 from pipeline.scene import Agents, MapData, Sample
 from pipeline.tokens import ACTION_TOKENS, TrajectoryTokenizer
+from pipeline.decode.protocol import goal_log_posterior
 from tests.factories import SMALL_MODEL, SMALL_TOKENS, random_inputs, small_planner
 
 
@@ -130,7 +131,7 @@ def test_goal_posterior_is_the_product_of_goal_marginals_of_a_masked_pass():
     inputs = random_inputs(planner, 3)
     with torch.no_grad():
         cache = planner.encode_prompt(inputs)
-        goal = planner.goal_posterior(cache)
+        goal = goal_log_posterior(planner, cache).exp()
         logits = planner(inputs, torch.full((3, 16), tok.mask_id))
     assert goal.shape == (3, tok.n_x, tok.n_y)
     px = torch.softmax(logits[:, 14, : tok.n_x], -1)
@@ -138,7 +139,7 @@ def test_goal_posterior_is_the_product_of_goal_marginals_of_a_masked_pass():
     torch.testing.assert_close(goal, px[:, :, None] * py[:, None, :], rtol=1e-4, atol=1e-7)
     torch.testing.assert_close(goal.sum((1, 2)), torch.ones(3))
     rows = torch.tensor([2, 2, 0])
-    torch.testing.assert_close(planner.goal_posterior(cache, rows), goal[rows], rtol=1e-5, atol=1e-8)
+    torch.testing.assert_close(goal_log_posterior(planner, cache, rows).exp(), goal[rows], rtol=1e-5, atol=1e-8)
 
 
 def test_gradients_reach_every_parameter_through_the_cache():

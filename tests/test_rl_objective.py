@@ -11,6 +11,7 @@ from pipeline.rl.objective import (
     clipped_objective, credited_transitions, goal_conditioned_advantages, group_advantages, k3_kl,
 )
 from pipeline.rl.rollout import Rollouts, rollout_decode_config, transition_log_probs
+from pipeline.errors import ConfigError
 from pipeline.tokens import GOAL_POSITIONS
 from tests.factories import config_planner as tiny_planner
 from tests.factories import random_inputs
@@ -44,6 +45,14 @@ def eq2_by_loops(log_prob, old, adv, changed, eps, ref=None, lam=0.0) -> float:
 
 
 # --- the objective on its own -------------------------------------------------------------------------------
+
+
+def test_the_rollout_policy_samples_full_frames_and_refuses_the_asd_schedule():
+    cfg = tiny_config("rl.temperature=0.5", "rl.n_goals=2")
+    policy = rollout_decode_config(cfg)
+    assert (policy.n_goals, policy.greedy, policy.temperature, policy.s_draft) == (2, False, 0.5, cfg.decode.s_draft)
+    with pytest.raises(ConfigError, match="decode.schedule=asd: RL rolls out full frames"):
+        rollout_decode_config(tiny_config("decode.schedule=asd"))
 
 
 def test_group_advantage_is_reward_minus_group_mean():

@@ -5,15 +5,15 @@ frames run decision - draft - reflect, and each lite-step frame reuses the previ
 
 Shift drops the waypoint whose time has passed, T_{t-1 -> t} carries the other seven into the current ego frame
 (a rigid transform by the previous ego pose as the current frame sees it), and the new last waypoint -- the
-goal, whose 4 s horizon now ends half a second later -- starts as [MASK]. S' = 1 + k_edit steps: one draft step
-commits the goal, then k_edit AutoEdit rounds correct the carried waypoints (the goal stays, as in every
-AutoEdit round). No goal pass, no NMS, one drafting step instead of S_draft.
+goal, whose 4 s horizon now ends half a second later -- starts as [MASK]. S' = 1 + decode.lite_k_edit steps:
+one draft step commits the goal, then lite_k_edit AutoEdit rounds correct the carried waypoints (the goal stays,
+as in every AutoEdit round). No goal pass, no NMS, one drafting step instead of S_draft. Which frames run lite is
+pipeline.decode.schedules' business.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Sequence
 
 import torch
 
@@ -21,10 +21,9 @@ from pipeline.config import DecodeConfig
 from pipeline.decode.autoedit import autoedit_steps
 from pipeline.decode.draft import draft_step
 from pipeline.decode.policy import Sampling
+from pipeline.decode.protocol import CachedPlanner, require_eval_mode
 from pipeline.decode.steps import Rollout, Step, run_steps
 from pipeline.model.kv import PromptCache
-from pipeline.model.planner import GoalPasses
-from pipeline.scene import PLAN_DT, Sample
 from pipeline.tokens import GOAL_POSITIONS, TrajectoryTokenizer
 
 
@@ -52,37 +51,12 @@ def lite_steps(mask_id: int, k_edit: int, threshold: float, sampling: Sampling) 
 
 
 @torch.no_grad()
-def lite_plan(planner: GoalPasses, cache: PromptCache, carried_xy: torch.Tensor, cfg: DecodeConfig,
-              k_edit: int = 1, generator: torch.Generator | None = None) -> Rollout:
-    """The lite-step frame for B scenes (row r of `cache` is scene r): S' = 1 + k_edit steps on the carried
-    plan. Greedy or sampled per cfg.greedy, AutoEdit's commit threshold cfg.edit_threshold."""
-    if planner.training:
-        raise ValueError("lite_plan: expected planner.eval() (dropout would randomise the plans)")
+def lite_plan(planner: CachedPlanner, cache: PromptCache, carried_xy: torch.Tensor, cfg: DecodeConfig,
+              generator: torch.Generator | None = None) -> Rollout:
+    """The lite-step frame for B scenes (row r of `cache` is scene r): S' = 1 + cfg.lite_k_edit steps on the
+    carried plan. Greedy or sampled per cfg.greedy, AutoEdit's commit threshold cfg.edit_threshold."""
+    require_eval_mode(planner, "lite_plan")
     sampling = Sampling.from_config(cfg, generator)
-    steps = lite_steps(planner.tokenizer.mask_id, k_edit, cfg.edit_threshold, sampling)
+    steps = lite_steps(planner.tokenizer.mask_id, cfg.lite_k_edit, cfg.edit_threshold, sampling)
     tokens = lite_tokens(planner.tokenizer, carried_xy.to(cache.prompt_valid.device))
     return run_steps(planner, cache, tokens, steps, sampling.temperature)
-
-
-def previous_frames(samples: Sequence[Sample]) -> list[int | None]:
-    """For each sample, the index of the sample one plan step (0.5 s) earlier of the same ego in the same log,
-    if `samples` holds it; None where the stream of that ego starts (or has a gap)."""
-    def step(s: Sample) -> int:
-        return round(float(s.meta["t0"]) / PLAN_DT)
-
-    index = {(s.ego_cluster, step(s)): i for i, s in enumerate(samples)}
-    return [index.get((s.ego_cluster, step(s) - 1)) for s in samples]
-
-
-def lite_frames(previous: Sequence[int | None]) -> list[bool]:
-    """Which frames ASD runs lite: every second frame of each ego's stream (its first frame is full), in any
-    order of the frames."""
-    depth: dict[int, int] = {}
-    for i in range(len(previous)):
-        chain = [i]
-        while chain[-1] not in depth and previous[chain[-1]] is not None:
-            chain.append(previous[chain[-1]])
-        known = depth.get(chain[-1], 0)
-        for k, j in enumerate(reversed(chain)):
-            depth.setdefault(j, known + k)
-    return [depth[i] % 2 == 1 for i in range(len(previous))]

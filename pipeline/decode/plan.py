@@ -25,7 +25,7 @@ from pipeline.decode.policy import Sampling
 from pipeline.decode.steps import Rollout, Step, run_steps
 from pipeline.model.inputs import PlannerInputs
 from pipeline.model.kv import PromptCache
-from pipeline.model.planner import Planner
+from pipeline.decode.protocol import CachedPlanner, goal_log_posterior, require_eval_mode
 
 
 @dataclass(frozen=True)
@@ -55,18 +55,17 @@ def decoding_steps(cfg: DecodeConfig, mask_id: int, sampling: Sampling) -> list[
 
 
 @torch.no_grad()
-def plan_cached(planner: Planner, cache: PromptCache, cfg: DecodeConfig, *, drafts_per_goal: int = 1,
+def plan_cached(planner: CachedPlanner, cache: PromptCache, cfg: DecodeConfig, *, drafts_per_goal: int = 1,
                 generator: torch.Generator | None = None) -> Plans:
     """Plans for the B scenes of an encoded prompt. `generator` drives every sampled step (goals, drafting,
     AutoEdit) when cfg.greedy is off; the same generator state gives the same plans."""
-    if planner.training:
-        raise ValueError("plan: expected planner.eval() (dropout would randomise the plans)")
+    require_eval_mode(planner, "plan")
     if drafts_per_goal < 1:
         raise ValueError(f"drafts_per_goal: expected >= 1, got {drafts_per_goal}")
     tok = planner.tokenizer
     sampling = Sampling.from_config(cfg, generator)
     steps = decoding_steps(cfg, tok.mask_id, sampling)  # validates the step settings before any work
-    goals = propose_goals(planner.goal_log_posterior(cache), tok, cfg.n_goals, cfg.top_k,
+    goals = propose_goals(goal_log_posterior(planner, cache), tok, cfg.n_goals, cfg.top_k,
                           cfg.nms_radius_m, sampling)
     b, g = goals.valid.shape
     fan_out = g * drafts_per_goal
@@ -77,7 +76,7 @@ def plan_cached(planner: Planner, cache: PromptCache, cfg: DecodeConfig, *, draf
     return Plans(goals, rollout, rows, drafts_per_goal)
 
 
-def plan(planner: Planner, inputs: PlannerInputs, cfg: DecodeConfig, *, drafts_per_goal: int = 1,
+def plan(planner: CachedPlanner, inputs: PlannerInputs, cfg: DecodeConfig, *, drafts_per_goal: int = 1,
          generator: torch.Generator | None = None) -> Plans:
     """Encode the prompts of `inputs` (on the planner's device) once, then `plan_cached`."""
     with torch.no_grad():

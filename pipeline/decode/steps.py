@@ -15,8 +15,8 @@ from typing import Callable, NamedTuple, Sequence
 import torch
 
 from pipeline.decode.policy import policy_log_probs
+from pipeline.decode.protocol import CachedPlanner
 from pipeline.model.kv import PromptCache
-from pipeline.model.planner import Planner
 
 PHASES = ("draft", "edit")
 
@@ -61,7 +61,7 @@ class Rollout:
         return self.states[:, self.phases.count("draft")]
 
 
-def run_steps(planner: Planner, cache: PromptCache, tokens: torch.Tensor, steps: Sequence[Step],
+def run_steps(planner: CachedPlanner, cache: PromptCache, tokens: torch.Tensor, steps: Sequence[Step],
               temperature: float) -> Rollout:
     """Apply `steps` to (R, 16) tokens, row r reading prompt row r of `cache` (one row per action row: select
     the fan-out once with cache.select). No host sync inside the loop."""
@@ -81,7 +81,7 @@ def run_steps(planner: Planner, cache: PromptCache, tokens: torch.Tensor, steps:
                    temperature=float(temperature))
 
 
-def replay_log_probs(planner: Planner, cache: PromptCache, rollout: Rollout, rows: torch.Tensor | None = None,
+def replay_log_probs(planner: CachedPlanner, cache: PromptCache, rollout: Rollout, rows: torch.Tensor | None = None,
                      temperature: float | None = None) -> torch.Tensor:
     """log pi(x^(s+1)_p | x^s) for every step and position, (R, S, 16), 0 where nothing changed: all S states
     in one action pass. `rows` maps rollout rows to prompt rows of `cache` (None: row r to row r). Runs with

@@ -1,15 +1,19 @@
 """How closely the exported graphs reproduce the torch planner: logits of the goal pass and of a random token
-block, and the plans of the whole decision - draft - reflect loop, on the same inputs."""
+block, and the plans of the whole decision - draft - reflect loop, on the same inputs; under decode.schedule=asd
+also the lite frame's plans, from each scene's full plan carried as if the ego had stood still."""
 
 from __future__ import annotations
 
 import dataclasses
+
 import torch
 
-from pipeline.config import DecodeConfig
+from pipeline.config import DecodeConfig, Schedule
+from pipeline.decode.asd import carry_plan, lite_plan
 from pipeline.decode.plan import plan
+from pipeline.decode.protocol import CachedPlanner, goal_log_posterior
 from pipeline.model.inputs import PlannerInputs
-from pipeline.model.planner import GoalPasses, Planner
+from pipeline.model.planner import Planner
 from pipeline.tokens import ACTION_TOKENS
 
 
@@ -22,7 +26,7 @@ def _logit_gap(a: torch.Tensor, b: torch.Tensor) -> tuple[float, bool]:
 
 
 @torch.no_grad()
-def parity_report(planner: Planner, runtime: GoalPasses, inputs: PlannerInputs, decode: DecodeConfig,
+def parity_report(planner: Planner, runtime: CachedPlanner, inputs: PlannerInputs, decode: DecodeConfig,
                   seed: int = 0) -> dict:
     """Greedy plans of both (decode.greedy is forced on) and their logits; positions are in metres."""
     planner = planner.cpu().eval()
@@ -30,13 +34,14 @@ def parity_report(planner: Planner, runtime: GoalPasses, inputs: PlannerInputs, 
     ref_cache, cache = planner.encode_prompt(inputs), runtime.encode_prompt(inputs)
     tokens = torch.randint(0, planner.tokenizer.mask_id + 1, (inputs.batch_size, ACTION_TOKENS),
                            generator=torch.Generator().manual_seed(seed))
-    goal_gap, goal_support = _logit_gap(planner.goal_log_posterior(ref_cache), runtime.goal_log_posterior(cache))
+    goal_gap, goal_support = _logit_gap(goal_log_posterior(planner, ref_cache), goal_log_posterior(runtime, cache))
     step_gap, step_support = _logit_gap(planner.action_logits(ref_cache, tokens), runtime.action_logits(cache, tokens))
     greedy = dataclasses.replace(decode, greedy=True)
     ref, got = plan(planner, inputs, greedy), plan(runtime, inputs, greedy)
     xy_gap = planner.tokenizer.detokenize(ref.final_tokens) - planner.tokenizer.detokenize(got.final_tokens)
-    return {
+    report = {
         "scenes": inputs.batch_size,
+        "schedule": decode.schedule.value,
         "n_goals": int(greedy.n_goals),
         "prompt_kv_max_abs_diff": max(float((a - b).abs().max()) for a, b in zip(ref_cache.keys + ref_cache.values,
                                                                                   cache.keys + cache.values)),
@@ -48,3 +53,8 @@ def parity_report(planner: Planner, runtime: GoalPasses, inputs: PlannerInputs, 
         "final_tokens_equal": float((ref.final_tokens == got.final_tokens).float().mean()),
         "final_waypoint_max_diff_m": float(xy_gap.norm(dim=-1).max()),
     }
+    if decode.schedule == Schedule.asd:
+        carried = carry_plan(planner.tokenizer.detokenize(ref.final_tokens[:, 0, 0]), torch.zeros(inputs.batch_size, 3))
+        ref_lite, got_lite = lite_plan(planner, ref_cache, carried, greedy), lite_plan(runtime, cache, carried, greedy)
+        report["lite_final_tokens_equal"] = float((ref_lite.final == got_lite.final).float().mean())
+    return report

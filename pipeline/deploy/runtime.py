@@ -1,5 +1,5 @@
-"""The exported graphs under onnxruntime, behind the torch planner's cached-path interface, so plan(),
-plan_cached() and the benchmarks decode through them unchanged. Tensors cross as numpy arrays on the CPU."""
+"""The exported graphs under onnxruntime, behind the cached-path interface decoding needs
+(pipeline.decode.protocol), so plan(), the decode schedules and the benchmarks decode through them unchanged. Tensors cross as numpy arrays on the CPU."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ import torch
 from pipeline.deploy.graphs import ACTION_INPUTS, ACTIONS_FILE, PROMPT_FILE, prompt_input_names
 from pipeline.model.inputs import PlannerInputs
 from pipeline.model.kv import PromptCache
-from pipeline.model.planner import GoalPasses
 from pipeline.model.spec import ModelSpec
 from pipeline.tokens import TrajectoryTokenizer
 
@@ -30,10 +29,8 @@ def _session(path: Path, threads: int):
     return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
 
 
-class OnnxPlanner(GoalPasses):
-    """encode_prompt / action_logits / goal_log_posterior of an exported planner, run by onnxruntime."""
-
-    training = False  # plan() refuses a planner in training mode; an exported graph has no dropout
+class OnnxPlanner:
+    """The cached path of an exported planner (pipeline.decode.protocol.CachedPlanner), run by onnxruntime."""
 
     def __init__(self, prompt_session, action_session, spec: ModelSpec, tokenizer: TrajectoryTokenizer):
         self.prompt_session, self.action_session = prompt_session, action_session
@@ -51,9 +48,6 @@ class OnnxPlanner(GoalPasses):
         folder = Path(folder)
         return cls(_session(folder / PROMPT_FILE, threads), _session(folder / ACTIONS_FILE, threads), spec,
                    tokenizer)
-
-    def eval(self) -> "OnnxPlanner":
-        return self
 
     def encode_prompt(self, inputs: PlannerInputs) -> PromptCache:
         feed = {name: getattr(inputs, name) for name in self.prompt_inputs}

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.config import FRAME_KINDS
 from pipeline.evaluation.baselines import BASELINES, METRICS
 from pipeline.evaluation.bootstrap import ClusterBootstrap, Interval
 
@@ -29,6 +30,7 @@ class SceneScores:
     keys: list[str]
     groups: list[str]
     columns: dict[str, np.ndarray]  # "<method>.<metric>" -> (scenes,) values
+    frames: list[str]  # each scene's frame kind under the run's decode.schedule ("full" where the file has none)
 
     @property
     def methods(self) -> list[str]:
@@ -70,7 +72,7 @@ def read_scenes(path: str | Path) -> SceneScores:
                 raise ValueError(f"{path}: line {line}, column {c}: expected a score in [0, 1], got {r[c]!r}")
             values.append(v)
         columns[c] = np.asarray(values)
-    return SceneScores(path, keys, [r["group"] for r in rows], columns)
+    return SceneScores(path, keys, [r["group"] for r in rows], columns, [r.get("frame") or "full" for r in rows])
 
 
 def _aligned(a: SceneScores, b: SceneScores) -> np.ndarray:
@@ -88,6 +90,25 @@ def _aligned(a: SceneScores, b: SceneScores) -> np.ndarray:
             raise ValueError(f"{a.path} and {b.path}: scene {key} is in cluster {group!r} in the first and "
                              f"{b.groups[i]!r} in the second")
     return index
+
+
+def _subset(run: SceneScores, rows: np.ndarray) -> SceneScores:
+    return SceneScores(run.path, [run.keys[i] for i in rows], [run.groups[i] for i in rows],
+                       {c: v[rows] for c, v in run.columns.items()}, [run.frames[i] for i in rows])
+
+
+def restrict_frames(a: SceneScores, b: SceneScores, frames: str) -> tuple[SceneScores, SceneScores]:
+    """Both runs on the scenes that run B planned as `frames` frames ("all": every scene): `lite` sets an asd
+    run's lite frames against the same frames of a draft_edit run."""
+    if frames == "all":
+        return a, b
+    if frames not in FRAME_KINDS:
+        raise ValueError(f"frames: expected all or one of {FRAME_KINDS}, got {frames!r}")
+    index = _aligned(a, b)
+    kept = np.flatnonzero([b.frames[i] == frames for i in index])
+    if not len(kept):
+        raise ValueError(f"{b.path}: no {frames} frames to compare on")
+    return _subset(a, kept), _subset(b, index[kept])
 
 
 def compare(a: SceneScores, b: SceneScores, resamples: int = 2000, seed: int = 0, metric: str = "pdms"

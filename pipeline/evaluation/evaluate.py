@@ -17,8 +17,9 @@ from typing import Callable, Iterable, Iterator, Sequence
 import numpy as np
 import torch
 
-from pipeline.config import Config, DecodeConfig
+from pipeline.config import FRAME_KINDS, LITE, Config, DecodeConfig
 from pipeline.decode.plan import Plans, plan_cached
+from pipeline.decode.schedules import StreamPlanner
 from pipeline.evaluation.baselines import BASELINE_LABELS, BASELINES, METRICS, markdown_table, summarise
 from pipeline.evaluation.bootstrap import ClusterBootstrap
 from pipeline.evaluation.figures import FigureScene
@@ -94,6 +95,7 @@ class Evaluation:
     rows: list[dict[str, dict[str, float]]] = field(default_factory=list)  # per scene: method -> metric -> value
     goals_valid: list[int] = field(default_factory=list)  # per scene: goals that survived NMS
     edited_tokens: list[int] = field(default_factory=list)  # per scene: goal-0 tokens AutoEdit changed
+    frames: list[str] = field(default_factory=list)  # per scene: the frame's kind under decode.schedule
     goal_figures: list[FigureScene] = field(default_factory=list)  # the widest PDMS spread over goals
     edit_figures: list[FigureScene] = field(default_factory=list)  # the largest PDMS change by AutoEdit
 
@@ -113,6 +115,10 @@ class Evaluation:
         out["goals_valid_mean"] = float(np.mean(self.goals_valid))
         out["autoedit_changed_scenes"] = float(np.mean(np.asarray(self.edited_tokens) > 0))
         out["autoedit_tokens_mean"] = float(np.mean(self.edited_tokens))
+        out["frames"] = {kind: self.frames.count(kind) for kind in FRAME_KINDS}
+        lite = [row for row, kind in zip(self.rows, self.frames) if kind == LITE]
+        if lite:  # decode.schedule=asd: the planner rows on the frames that carried a plan
+            out["lite_frames"] = summarise(lite, self.planner_methods)
         if resamples > 0:
             bootstrap = ClusterBootstrap(self.groups, resamples, seed)
             for method in self.planner_methods:
@@ -122,13 +128,14 @@ class Evaluation:
         return out
 
     def scene_rows(self) -> list[dict]:
-        """One row per scene: its key and cluster, every method's sub-scores and PDMS as "<method>.<metric>"
-        (fractions, as the scorer gives them), the goals that survived NMS and the tokens AutoEdit changed."""
-        return [{"key": key, "group": group,
+        """One row per scene: its key, cluster and frame kind, every method's sub-scores and PDMS as
+        "<method>.<metric>" (fractions, as the scorer gives them), the goals that survived NMS and the tokens
+        AutoEdit changed."""
+        return [{"key": key, "group": group, "frame": frame,
                  **{f"{method}.{m}": per[m] for method, per in row.items() for m in METRICS},
                  "goals_valid": goals, "autoedit_tokens": edited}
-                for key, group, row, goals, edited in zip(self.keys, self.groups, self.rows, self.goals_valid,
-                                                          self.edited_tokens)]
+                for key, group, frame, row, goals, edited in zip(self.keys, self.groups, self.frames, self.rows,
+                                                                 self.goals_valid, self.edited_tokens)]
 
 
 def pick(scores: dict[str, np.ndarray], i: int, j: int) -> dict[str, float]:
@@ -137,19 +144,21 @@ def pick(scores: dict[str, np.ndarray], i: int, j: int) -> dict[str, float]:
 
 def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
              progress: Callable[[int], None] | None = None) -> Evaluation:
-    """Plan every sample with cfg.decode at N_g = cfg.eval.best_of goals; score it next to the baselines."""
+    """Plan every sample with cfg.decode at N_g = cfg.eval.best_of goals, in order as frames of ego streams under
+    decode.schedule (pipeline.decode.schedules); score it next to the baselines."""
     ev, g = cfg.eval, cfg.eval.best_of
     decode = dataclasses.replace(cfg.decode, n_goals=g)
     runner = ScenePlanner(planner, ev.seed, decode.greedy)
+    stream = StreamPlanner(planner, decode, runner.generator)
     result = Evaluation(best_of=g)
     goal_top, edit_top = _TopScenes(ev.figures), _TopScenes(ev.figures)
     nb = len(BASELINES)
     with CandidateScoring(cfg.pdms) as scoring:
         for batch in batched(samples, ev.batch_size):
-            plans = runner.plan(runner.encode(batch), decode)
-            drafted, final = plans.drafted_tokens[:, :, 0], plans.final_tokens[:, :, 0]  # (B, G, 16)
+            plans = stream.plan(batch, runner.encode(batch))
+            drafted, final = plans.drafted, plans.final  # (B, G, 16)
             drafts, finals = runner.poses(drafted), runner.poses(final)
-            valid, goals_xy = plans.goals.valid.cpu().numpy(), plans.goals.xy.cpu().numpy()
+            valid, goals_xy = plans.valid.cpu().numpy(), plans.goals_xy.cpu().numpy()
             edited = (drafted[:, 0] != final[:, 0]).sum(-1).cpu().numpy()
             scores = scoring.score(batch, np.concatenate([drafts, finals], axis=1), baselines=True)
             for i, sample in enumerate(batch):
@@ -163,6 +172,7 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
                 result.groups.append(group)
                 result.goals_valid.append(int(valid[i].sum()))
                 result.edited_tokens.append(int(edited[i]))
+                result.frames.append(plans.kinds[i])
 
                 def figure(i=i, sample=sample, pdms_draft=pdms_draft, pdms_final=pdms_final) -> FigureScene:
                     return FigureScene(replace(sample, cameras=None), goals_xy[i], valid[i], drafts[i], finals[i],
@@ -183,10 +193,15 @@ def difference_key(method: str, baseline: str) -> str:
 
 
 def table(summary: dict, label: str, best_of: int) -> str:
-    """The NAVSIM-style table; below it, when the summary has them, the PDMS differences to each baseline."""
+    """The NAVSIM-style table; below it, when the summary has them, the planner rows on the lite frames of an asd
+    run and the PDMS differences to each baseline."""
     labels = method_labels(label, best_of)
     text = markdown_table(summary, labels)
     planners = [m for m in labels if m not in BASELINES]
+    if "lite_frames" in summary:
+        frames = summary["frames"]
+        text += (f"\nThe {frames[LITE]} lite frames of {sum(frames.values())} (decode.schedule=asd):\n\n"
+                 + markdown_table(summary["lite_frames"], {m: labels[m] for m in planners}))
     if difference_key(planners[0], BASELINES[0]) not in summary:
         return text
     lines = ["", "| PDMS difference, 95% interval (bootstrap over egos) | "

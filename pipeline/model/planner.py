@@ -1,14 +1,13 @@
-"""The ReflectDrive-2 planner: camera/instruction/ego prompt, shared backbone, action head, goal posterior.
+"""The ReflectDrive-2 planner: camera/instruction/ego prompt, shared backbone, action head.
 
     planner = build_planner(cfg)                       # or Planner(cfg.model.spec(), tokenizer)
     cache = planner.encode_prompt(inputs)              # once per scene
-    goal = planner.goal_posterior(cache)               # (B, n_x, n_y)
     logits = planner.action_logits(cache, tokens, rows)  # (B', 16, V): many drafts per scene, one prompt pass
+
+The goal posterior is read from a pass over a fully masked action block (pipeline.decode.protocol).
 """
 
 from __future__ import annotations
-
-from abc import ABC, abstractmethod
 
 import torch
 from torch import nn
@@ -25,29 +24,7 @@ from pipeline.scene import HISTORY_STEPS
 from pipeline.tokens import ACTION_TOKENS, TrajectoryTokenizer
 
 
-class GoalPasses(ABC):
-    """The goal posterior from a pass over a fully masked action block, for any planner with the cached path
-    (`tokenizer`, `action_logits`): the torch Planner and pipeline.deploy's onnxruntime planner."""
-
-    tokenizer: TrajectoryTokenizer
-
-    @abstractmethod
-    def action_logits(self, cache: PromptCache, action_tokens: torch.Tensor,
-                      rows: torch.Tensor | None = None) -> torch.Tensor:
-        """(B', 16) ids -> (B', 16, V) logits; `rows` maps each action row to its prompt row (None: row i)."""
-
-    def goal_log_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """(B', n_x, n_y) log p(x8, y8) from a pass over a fully masked action block."""
-        n = cache.batch_size if rows is None else rows.shape[0]
-        masked = torch.full((n, ACTION_TOKENS), self.tokenizer.mask_id, dtype=torch.long,
-                            device=cache.prompt_valid.device)
-        return self.tokenizer.goal_log_posterior(self.action_logits(cache, masked, rows))
-
-    def goal_posterior(self, cache: PromptCache, rows: torch.Tensor | None = None) -> torch.Tensor:
-        return self.goal_log_posterior(cache, rows).exp()
-
-
-class Planner(GoalPasses, nn.Module):
+class Planner(nn.Module):
     def __init__(self, spec: ModelSpec, tokenizer: TrajectoryTokenizer):
         super().__init__()
         self.spec, self.tokenizer = spec, tokenizer

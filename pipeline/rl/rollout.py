@@ -25,7 +25,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from pipeline.config import Config, DecodeConfig
+from pipeline.config import Config, DecodeConfig, Schedule
+from pipeline.errors import ConfigError
 from pipeline.decode.plan import Plans, plan
 from pipeline.decode.policy import policy_log_probs
 from pipeline.decode.steps import Rollout, replay_log_probs
@@ -80,7 +81,13 @@ class Rollouts:
 
 
 def rollout_decode_config(cfg: Config) -> DecodeConfig:
-    """cfg.decode with N_g = rl.n_goals and sampling at rl.temperature: the policy whose transitions RL credits."""
+    """cfg.decode with N_g = rl.n_goals and sampling at rl.temperature: the policy whose transitions RL credits.
+    Its rollouts are full frames of scenes drawn from a shuffled stream: decode.schedule=asd, whose lite frames
+    need the previous frame's plan, is refused."""
+    if cfg.decode.schedule != Schedule.draft_edit:
+        raise ConfigError(f"decode.schedule={cfg.decode.schedule}: RL rolls out full frames of shuffled train scenes "
+                          "(draft_edit); a lite frame needs its ego's previous frame, which the scene stream does "
+                          "not keep (evaluate and export take asd)")
     return dataclasses.replace(cfg.decode, n_goals=cfg.rl.n_goals, greedy=False, temperature=cfg.rl.temperature)
 
 

@@ -56,7 +56,7 @@ from pipeline.model.planner import Planner
 from pipeline.rl.objective import (
     GOAL_PHASE, clipped_objective, credited_transitions, goal_conditioned_advantages, group_advantages,
 )
-from pipeline.rl.rollout import Rollouts, sample_rollouts, transition_log_probs
+from pipeline.rl.rollout import Rollouts, rollout_decode_config, sample_rollouts, transition_log_probs
 from pipeline.scene import Sample
 from pipeline.training.checkpoint import resume_checkpoint
 from pipeline.model.checkpoint import load_planner, read_checkpoint
@@ -265,6 +265,7 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
     from pipeline.tracking import start_run
 
     rl, out = cfg.rl, Path(cfg.rl.out)
+    rollout_decode_config(cfg)  # the rollout policy's settings, checked before any work
     device = resolve_device(rl.device)
     resume = resume_path(cfg)
     state = read_checkpoint(resume, "cpu")[RL_STATE] if resume else {}
