@@ -1,10 +1,11 @@
-# The SFT loss terms in one plot (the sft stage's own plot entry shows the total); runs with a term switched
-# off lack its column, and this plot reports it missing.
+# The SFT loss terms in one plot (the sft stage's own plot entry shows the total): pipeline.losses.LOSS_TERMS and
+# the total (tests/test_layers.py holds them equal); runs with a term switched off lack its column, and this plot
+# reports it missing.
 plots:
   - sft_loss_terms:
       x: step
       y:
-        ${train.out}/loss_curve.csv: [dlm, sap, field, total]
+        ${train.out}/loss_curve.csv: [dlm, field, sap, route_aux, total]
 stages:
   prepare:
     cmd: python -m stages.prepare

@@ -1,4 +1,4 @@
-"""The supervised objective of paper §4 (eq. 12): L_sup = L_DLM + λ_SAP L_SAP + λ_field L_field.
+"""The supervised objective of paper §4 (eq. 12): L_sup = L_DLM + λ_SAP L_SAP + λ_field L_field, in torch.
 
 - L_DLM (eq. 1): each action token masked with probability t ~ U(0, 1) (one t per sample), cross-entropy on all
   16 positions.
@@ -6,34 +6,51 @@
   by α about the ego origin); the perturbed tokens are the input, unmasked, and the clean tokens the target.
 - L_field (eqs. 10-11): per waypoint, the product of the x and y marginals on the token grid against the DAC cost
   field of the sample's drivable area, with the log barrier -log(1 - p) C, summed over waypoints and cells.
-  With loss.field_margin > 0 the area is first eroded by that many metres (see eroded_drivable).
 
 With model.route_aux_points > 0 the objective adds λ_route_aux L_route_aux, a training-only auxiliary term (not the
 paper's): the route centreline ahead regressed from the prompt embeddings (pipeline.model.route_aux).
 
-The cost field is per sample and is built in the data loader (`TargetBuilder`): 12-18 ms a sample on the
-default 544 x 256 grid with NGSIM maps on a 2-core CPU, about half of it the EDT. The field loss itself never
-forms the (B, 8, n_x, n_y) product (see field_log_barrier): ~17 ms forward + backward for a batch of 32.
+The terms are declared once, in LOSS_TERMS (name, weight, when it is on): the objective sums them, the training
+module logs them, the loss curve has a column for each. The targets (tokens, cost fields, route points) are built
+from Samples in the data loader by pipeline.targets; the field loss never forms the (B, 8, n_x, n_y) product
+(field_log_barrier).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable
 
-import numpy as np
-import shapely
 import torch
 import torch.nn.functional as F
-from scipy import ndimage
 
-from pipeline.errors import DataError
 from pipeline.config import LossConfig
-from pipeline.model.inputs import POSITION_SCALE, PlannerInputs, route_features
+from pipeline.model.inputs import PlannerInputs
 from pipeline.model.planner import Planner
-from pipeline.scene import DRIVABLE_POLYGON_TYPES, FUTURE_STEPS, MapData, Sample
+from pipeline.model.spec import ModelSpec
 from pipeline.tokens import TrajectoryTokenizer, headings_from_waypoints
+
+
+@dataclass(frozen=True)
+class LossTerm:
+    name: str  # the objective's output key, the loss-curve column, train/<name> and val/<name> in MLflow
+    weight: Callable[[LossConfig], float]  # its factor in L_sup
+    enabled: Callable[[LossConfig, ModelSpec], bool]
+
+
+LOSS_TERMS = (  # in the order L_sup sums them
+    LossTerm("dlm", lambda cfg: 1.0, lambda cfg, spec: cfg.use_dlm),
+    LossTerm("field", lambda cfg: cfg.lambda_field, lambda cfg, spec: cfg.use_field),
+    LossTerm("sap", lambda cfg: cfg.lambda_sap, lambda cfg, spec: cfg.use_sap),
+    LossTerm("route_aux", lambda cfg: cfg.lambda_route_aux, lambda cfg, spec: spec.route_aux_points > 0),
+)
+TOTAL = "total"  # the weighted sum of the enabled terms
+
+
+def active_terms(cfg: LossConfig, spec: ModelSpec) -> tuple[LossTerm, ...]:
+    return tuple(t for t in LOSS_TERMS if t.enabled(cfg, spec))
+
 
 # --- structure-aware perturbations (eqs. 6-7) -----------------------------------------------------------------
 
@@ -127,75 +144,6 @@ def token_accuracy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
 # --- drivable-area field (eqs. 10-11) -----------------------------------------------------------------------
 
 
-class DrivableRasterizer:
-    """The drivable area (union of ROADBLOCK / INTERSECTION / CARPARK_AREA polygons) on the token grid.
-
-    contains_xy at every cell centre, coarse to fine: a block of `block` x `block` cells wholly inside the area
-    (or wholly apart from it) is settled by one box test; only centres in boundary blocks are tested one by one.
-    The block boxes are fixed in the ego frame and built once."""
-
-    def __init__(self, tokenizer: TrajectoryTokenizer, block: int = 8):
-        self.xs, self.ys = tokenizer.x_centres().numpy(), tokenizer.y_centres().numpy()
-        self.block, half = block, tokenizer.resolution / 2
-        nx, ny = len(self.xs), len(self.ys)
-        x_lo, y_lo = self.xs[::block] - half, self.ys[::block] - half
-        x_hi = self.xs[np.minimum(np.arange(len(x_lo)) * block + block, nx) - 1] + half
-        y_hi = self.ys[np.minimum(np.arange(len(y_lo)) * block + block, ny) - 1] + half
-        bx0, by0 = np.meshgrid(x_lo, y_lo, indexing="ij")
-        bx1, by1 = np.meshgrid(x_hi, y_hi, indexing="ij")
-        self.boxes = shapely.box(bx0, by0, bx1, by1)
-        # Clip one cell beyond the outer centres: a centre on the clip edge would not count as inside.
-        r = tokenizer.resolution
-        self.clip = (self.xs[0] - r, self.ys[0] - r, self.xs[-1] + r, self.ys[-1] + r)
-
-    def _expand(self, blocks: np.ndarray) -> np.ndarray:
-        b = self.block
-        return np.repeat(np.repeat(blocks, b, 0), b, 1)[: len(self.xs), : len(self.ys)]
-
-    def __call__(self, map_data: MapData, source: str = "sample") -> np.ndarray:
-        """-> (n_x, n_y) bool, True at cell centres inside the drivable area. Malformed polygons raise DataError
-        naming `source` and the polygon."""
-        rings = []
-        for p in map_data.polygons_of(DRIVABLE_POLYGON_TYPES):
-            ring = np.asarray(p.exterior, dtype=np.float64)
-            if ring.ndim != 2 or ring.shape[1] != 2 or len(ring) < 3 or not np.isfinite(ring).all():
-                raise DataError(source, f"map.polygons[{p.id}].exterior",
-                                f"(P >= 3, 2) finite points, got shape {ring.shape}")
-            rings.append(ring)
-        inside = np.zeros((len(self.xs), len(self.ys)), dtype=bool)
-        if not rings:
-            return inside
-        polygons = shapely.polygons(shapely.linearrings(
-            np.concatenate(rings), indices=np.repeat(np.arange(len(rings)), [len(r) for r in rings])))
-        area = shapely.union_all(shapely.clip_by_rect(shapely.make_valid(polygons), *self.clip))
-        shapely.prepare(area)
-        whole = shapely.contains(area, self.boxes)
-        mixed = shapely.intersects(area, self.boxes) & ~whole
-        inside = self._expand(whole)
-        ix, iy = np.nonzero(self._expand(mixed))
-        inside[ix, iy] = shapely.contains_xy(area, self.xs[ix], self.ys[iy])
-        return inside
-
-
-def dac_cost_field(drivable: np.ndarray, resolution: float, r_dac: float, eps_safe: float) -> np.ndarray:
-    """Eq. 11: C = max(0, r_DAC * d_out - eps_safe), d_out the distance (m) from each cell centre to the nearest
-    drivable cell centre, 0 inside. Only the drivable area on the grid counts. Needs a drivable cell."""
-    if not drivable.any():
-        raise ValueError("dac_cost_field: no drivable cell on the token grid")
-    d_out = ndimage.distance_transform_edt(~drivable, sampling=resolution)
-    return np.maximum(0.0, r_dac * d_out - eps_safe).astype(np.float32)
-
-
-def eroded_drivable(drivable: np.ndarray, resolution: float, margin: float) -> np.ndarray:
-    """The cells whose centre lies at least `margin` metres inside the drivable area, the edge taken half a cell
-    beyond the last drivable centre; margin 0 returns the area unchanged. Cells on the grid's border count as
-    interior (the area beyond the grid is unknown)."""
-    if margin == 0:
-        return drivable
-    d_in = ndimage.distance_transform_edt(drivable, sampling=resolution) - resolution / 2
-    return d_in >= margin
-
-
 def field_log_barrier(log_px: torch.Tensor, log_py: torch.Tensor, cost: torch.Tensor,
                       series_terms: int = 4, exact_above: float = 0.1) -> torch.Tensor:
     """Eq. 10 per row: sum over waypoints t and cells (i, j) of -log(1 - p_x^t[i] p_y^t[j]) C[i, j].
@@ -229,11 +177,13 @@ def field_loss(logits: torch.Tensor, cost: torch.Tensor, valid: torch.Tensor,
     return field_log_barrier(log_px, log_py, cost[valid].to(log_px.dtype)).mean()
 
 
-# --- targets and the objective ------------------------------------------------------------------------------
+# --- the objective ----------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class SupervisedTargets:
+    """What a batch is scored against (pipeline.targets builds it from Samples)."""
+
     expert_xy: torch.Tensor  # (B, 8, 2) float32, metres
     tokens: torch.Tensor  # (B, 16) int64 clean tokens
     clamped: torch.Tensor  # (B, 16) bool: expert coordinate outside the token range
@@ -247,53 +197,6 @@ class SupervisedTargets:
         return SupervisedTargets(*(move(getattr(self, f)) for f in self.__dataclass_fields__))
 
 
-class TargetBuilder:
-    """Samples -> SupervisedTargets, in the data loader: the expert's tokens; when the field loss is on, each
-    sample's DAC cost field (a sample with no drivable cell on the grid, after erosion by loss.field_margin, gets
-    field_valid False); with `route_aux_points` > 0, the auxiliary head's route points."""
-
-    def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig, route_aux_points: int = 0,
-                 route_spacing: float = 5.0):
-        self.tokenizer, self.cfg = tokenizer, cfg
-        self.rasterize = DrivableRasterizer(tokenizer) if cfg.use_field else None
-        self.route_aux_points, self.route_spacing = route_aux_points, route_spacing
-
-    def __call__(self, samples: Sequence[Sample]) -> SupervisedTargets:
-        return targets_from_samples(samples, self.tokenizer, self.cfg, self.rasterize, self.route_aux_points,
-                                    self.route_spacing)
-
-
-def targets_from_samples(samples: Sequence[Sample], tokenizer: TrajectoryTokenizer, cfg: LossConfig,
-                         rasterize: DrivableRasterizer | None = None, route_aux_points: int = 0,
-                         route_spacing: float = 5.0) -> SupervisedTargets:
-    xy = []
-    for s in samples:
-        e = np.asarray(s.expert)
-        if e.shape != (FUTURE_STEPS, 3) or not np.isfinite(e).all():
-            raise DataError(s.key, "expert", f"finite ({FUTURE_STEPS}, 3) x, y, heading, got shape {e.shape}")
-        xy.append(e[:, :2])
-    expert_xy = torch.from_numpy(np.stack(xy).astype(np.float32))
-    tok = tokenizer.tokenize(expert_xy)
-    cost = valid = None
-    if cfg.use_field:
-        rasterize = rasterize or DrivableRasterizer(tokenizer)
-        rasters = [eroded_drivable(rasterize(s.map, s.key), tokenizer.resolution, cfg.field_margin)
-                   for s in samples]
-        valid = torch.tensor([r.any() for r in rasters])
-        cost = torch.from_numpy(np.stack([
-            dac_cost_field(r, tokenizer.resolution, cfg.r_dac, cfg.eps_safe) if r.any()
-            else np.zeros(r.shape, np.float32)
-            for r in rasters
-        ]))
-    route_xy = route_valid = None
-    if route_aux_points:
-        feats, on_route = zip(*(route_features(np.asarray(s.map.route, np.float64), route_aux_points, route_spacing)
-                                for s in samples))
-        route_xy = torch.from_numpy(np.stack(feats)[..., :2] * POSITION_SCALE)
-        route_valid = torch.from_numpy(np.stack(on_route))
-    return SupervisedTargets(expert_xy, tok.tokens, tok.clamped, cost, valid, route_xy, route_valid)
-
-
 def route_aux_loss(predicted: torch.Tensor, route_xy: torch.Tensor, route_valid: torch.Tensor) -> torch.Tensor:
     """Huber loss (1 m: quadratic below, linear above) on the route points' x and y in metres, averaged over the
     points on the route; 0 where a batch has none."""
@@ -305,55 +208,51 @@ class SupervisedObjective:
     """L_sup for one batch. The prompt is encoded once; the DLM block and the SAP block share its KV cache
     and go through the action pass together."""
 
-    def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig):
+    def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig, spec: ModelSpec):
         self.tokenizer, self.cfg = tokenizer, cfg
+        self.terms = active_terms(cfg, spec)
 
     def __call__(self, model: Planner, inputs: PlannerInputs, targets: SupervisedTargets,
                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """-> {"loss", and per enabled term "dlm"/"sap"/"field"/"route_aux", "dlm_acc"/"sap_acc", "mask_rate",
-        "sap_clamped"} (scalars). The route_aux term is on where the model has the auxiliary route head."""
+        """-> scalars: each active term by name, TOTAL, and the diagnostics dlm_acc / sap_acc, mask_rate and
+        sap_clamped where their block ran."""
         cfg, tok = self.cfg, self.tokenizer
+        on = {t.name for t in self.terms}
         clean = targets.tokens
         b = clean.shape[0]
         blocks, out = [], {}
-        if cfg.use_dlm or cfg.use_field:
+        if on & {"dlm", "field"}:  # the field loss reads the marginals of the DLM block
             corrupted, masked, _ = mask_tokens(clean, tok.mask_id, generator)
             blocks.append(corrupted)
             out["mask_rate"] = masked.float().mean()
-        if cfg.use_sap:
+        if "sap" in on:
             perturbed_xy, _, _ = perturb(targets.expert_xy, cfg, generator)
             perturbed = tok.tokenize(perturbed_xy)
             blocks.append(perturbed.tokens)
             out["sap_clamped"] = perturbed.clamped.sum().float()
-        if model.route_aux is None:
-            cache = model.encode_prompt(inputs)
-        else:
+        if "route_aux" in on:
             if targets.route_xy is None or targets.route_valid is None:
                 raise ValueError("model.route_aux_points is set but the targets carry no route points (build "
-                                 "them with TargetBuilder and the model's route_aux_points)")
+                                 "them with pipeline.targets.TargetBuilder and the model's route_aux_points)")
             cache, route_xy = model.encode_prompt_with_route_aux(inputs)
             out["route_aux"] = route_aux_loss(route_xy, targets.route_xy, targets.route_valid)
+        else:
+            cache = model.encode_prompt(inputs)
         rows = torch.arange(b, device=clean.device).repeat(len(blocks))
         logits = model.action_logits(cache, torch.cat(blocks), rows).split(b)
-
-        loss = logits[0].new_zeros(())
-        if cfg.use_dlm or cfg.use_field:
-            dlm_logits = logits[0]
-            if cfg.use_dlm:
-                out["dlm"] = token_cross_entropy(dlm_logits, clean)
-                out["dlm_acc"] = token_accuracy(dlm_logits, clean)
-                loss = loss + out["dlm"]
-            if cfg.use_field:
-                if targets.cost is None or targets.field_valid is None:
-                    raise ValueError("loss.use_field is on but the targets carry no cost field "
-                                     "(build them with targets_from_samples and the same loss config)")
-                out["field"] = field_loss(dlm_logits, targets.cost, targets.field_valid, tok)
-                loss = loss + cfg.lambda_field * out["field"]
-        if cfg.use_sap:
+        if "dlm" in on:
+            out["dlm"] = token_cross_entropy(logits[0], clean)
+            out["dlm_acc"] = token_accuracy(logits[0], clean)
+        if "field" in on:
+            if targets.cost is None or targets.field_valid is None:
+                raise ValueError("loss.use_field is on but the targets carry no cost field (build them with "
+                                 "pipeline.targets.TargetBuilder and the same loss config)")
+            out["field"] = field_loss(logits[0], targets.cost, targets.field_valid, tok)
+        if "sap" in on:
             out["sap"] = token_cross_entropy(logits[-1], clean)
             out["sap_acc"] = token_accuracy(logits[-1], clean)
-            loss = loss + cfg.lambda_sap * out["sap"]
-        if "route_aux" in out:
-            loss = loss + cfg.lambda_route_aux * out["route_aux"]
-        out["loss"] = loss
+        total = logits[0].new_zeros(())
+        for term in self.terms:
+            total = total + term.weight(cfg) * out[term.name]
+        out[TOTAL] = total
         return out

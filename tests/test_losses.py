@@ -9,9 +9,10 @@ import torch
 from pipeline.errors import DataError
 from pipeline.config import LossConfig
 from pipeline.losses import (
-    DrivableRasterizer, SupervisedObjective, TargetBuilder, route_aux_loss, arc_lengths, dac_cost_field, eroded_drivable,
-    field_log_barrier, field_loss, mask_tokens, perturb, rescale_progress, rotate, token_cross_entropy,
+    LOSS_TERMS, TOTAL, SupervisedObjective, active_terms, arc_lengths, field_log_barrier, field_loss, mask_tokens,
+    perturb, rescale_progress, rotate, route_aux_loss, token_cross_entropy,
 )
+from pipeline.targets import DrivableRasterizer, TargetBuilder, dac_cost_field, eroded_drivable
 from pipeline.model.inputs import inputs_from_samples
 from pipeline.model.planner import Planner
 from pipeline.scene import Agents, MapData, MapPolygon, Sample
@@ -281,6 +282,7 @@ def test_field_loss_skips_rows_without_a_field():
 # --- the objective ----------------------------------------------------------------------------------------
 
 MODEL = SMALL_MODEL
+AUX_MODEL = dataclasses.replace(MODEL, route_aux_points=4)
 
 
 def sample(i: int, with_road: bool = True) -> Sample:
@@ -320,33 +322,41 @@ def test_targets_from_samples():
 def test_supervised_loss_combines_the_switched_terms():
     cfg = LossConfig(lambda_sap=0.3, lambda_field=0.02)
     planner, tok, inputs, targets = make_batch(cfg)
-    full = SupervisedObjective(tok, cfg)(planner, inputs, targets, torch.Generator().manual_seed(5))
+    full = SupervisedObjective(tok, cfg, planner.spec)(planner, inputs, targets, torch.Generator().manual_seed(5))
     expected = full["dlm"] + 0.3 * full["sap"] + 0.02 * full["field"]
-    torch.testing.assert_close(full["loss"], expected)
+    torch.testing.assert_close(full[TOTAL], expected)
     assert float(full["field"].detach()) > 0 and 0 <= float(full["dlm_acc"]) <= 1
 
     # The same draws (mask first, then perturbation) with SAP off: the DLM and field terms are unchanged.
     no_sap = LossConfig(use_sap=False, lambda_field=0.02)
-    part = SupervisedObjective(tok, no_sap)(planner, inputs, targets, torch.Generator().manual_seed(5))
+    part = SupervisedObjective(tok, no_sap, planner.spec)(planner, inputs, targets, torch.Generator().manual_seed(5))
     assert "sap" not in part
     torch.testing.assert_close(part["dlm"], full["dlm"])
-    torch.testing.assert_close(part["loss"], full["dlm"] + 0.02 * full["field"])
+    torch.testing.assert_close(part[TOTAL], full["dlm"] + 0.02 * full["field"])
 
     only_sap = LossConfig(use_dlm=False, use_field=False)
     _, _, _, plain = make_batch(only_sap)
-    sap = SupervisedObjective(tok, only_sap)(planner, inputs, plain, torch.Generator().manual_seed(5))
-    assert set(sap) == {"loss", "sap", "sap_acc", "sap_clamped"}
-    torch.testing.assert_close(sap["loss"], 0.5 * sap["sap"])
+    sap = SupervisedObjective(tok, only_sap, planner.spec)(planner, inputs, plain, torch.Generator().manual_seed(5))
+    assert set(sap) == {TOTAL, "sap", "sap_acc", "sap_clamped"}
+    torch.testing.assert_close(sap[TOTAL], 0.5 * sap["sap"])
     with pytest.raises(ValueError, match="at least one term"):
-        SupervisedObjective(tok, LossConfig(use_dlm=False, use_sap=False, use_field=False))
+        LossConfig(use_dlm=False, use_sap=False, use_field=False)
     with pytest.raises(ValueError, match="no cost field"):
-        SupervisedObjective(tok, cfg)(planner, inputs, plain)
+        SupervisedObjective(tok, cfg, planner.spec)(planner, inputs, plain)
+
+
+def test_the_terms_are_declared_once_and_summed_where_they_are_on():
+    assert [t.name for t in LOSS_TERMS] == ["dlm", "field", "sap", "route_aux"]
+    cfg = LossConfig(use_sap=False, lambda_field=0.3, lambda_route_aux=0.7)
+    assert [t.name for t in active_terms(cfg, MODEL.spec())] == ["dlm", "field"]
+    assert [t.name for t in active_terms(cfg, AUX_MODEL.spec())] == ["dlm", "field", "route_aux"]
+    assert [t.weight(cfg) for t in LOSS_TERMS] == [1.0, 0.3, 0.5, 0.7]
 
 
 def test_supervised_loss_trains_the_planner():
     cfg = LossConfig()
     planner, tok, inputs, targets = make_batch(cfg, n=2)
-    first, last = fit(SupervisedObjective(tok, cfg), planner, inputs, targets, steps=25, term="loss")
+    first, last = fit(SupervisedObjective(tok, cfg, planner.spec), planner, inputs, targets, steps=25, term=TOTAL)
     assert last < 0.6 * first
 
 
@@ -358,15 +368,13 @@ def fit(objective, planner, inputs, targets, steps: int, term: str) -> tuple[flo
     for _ in range(steps):
         out = objective(planner, inputs, targets, g)
         opt.zero_grad()
-        out["loss"].backward()
+        out[TOTAL].backward()
         opt.step()
         values.append(float(out[term].detach()))
     return values[0], values[-1]
 
 
 # --- the auxiliary route head (training only) --------------------------------------------------------------
-
-AUX_MODEL = dataclasses.replace(MODEL, route_aux_points=4)
 
 
 def route_sample(i: int, route: np.ndarray) -> Sample:
@@ -409,10 +417,10 @@ def aux_batch(cfg: LossConfig):
 def test_route_aux_term_joins_the_objective():
     cfg = LossConfig(lambda_route_aux=0.7)
     planner, tok, inputs, targets = aux_batch(cfg)
-    out = SupervisedObjective(tok, cfg)(planner, inputs, targets, torch.Generator().manual_seed(5))
+    out = SupervisedObjective(tok, cfg, planner.spec)(planner, inputs, targets, torch.Generator().manual_seed(5))
     cache, predicted = planner.encode_prompt_with_route_aux(inputs)
     torch.testing.assert_close(out["route_aux"], route_aux_loss(predicted, targets.route_xy, targets.route_valid))
-    torch.testing.assert_close(out["loss"], out["dlm"] + 0.5 * out["sap"] + 0.1 * out["field"]
+    torch.testing.assert_close(out[TOTAL], out["dlm"] + 0.5 * out["sap"] + 0.1 * out["field"]
                                + 0.7 * out["route_aux"])
     # The same prompt cache as the plain encoding: plans never see the head.
     plain = planner.encode_prompt(inputs)
@@ -424,13 +432,13 @@ def test_route_aux_term_joins_the_objective():
     assert planner.camera_encoder.patch.weight.grad.abs().sum() > 0
     assert all(p.grad is None for p in planner.action_head.parameters())
     with pytest.raises(ValueError, match="no route points"):
-        SupervisedObjective(tok, cfg)(planner, inputs, make_batch(cfg)[3])
+        SupervisedObjective(tok, cfg, planner.spec)(planner, inputs, make_batch(cfg)[3])
     with pytest.raises(ValueError, match="lambda_route_aux"):
-        SupervisedObjective(tok, LossConfig(lambda_route_aux=-1.0))
+        LossConfig(lambda_route_aux=-1.0)
 
 
 def test_route_aux_head_learns_the_route():
     cfg = LossConfig(use_sap=False, use_field=False)
     planner, tok, inputs, targets = aux_batch(cfg)
-    first, last = fit(SupervisedObjective(tok, cfg), planner, inputs, targets, steps=40, term="route_aux")
+    first, last = fit(SupervisedObjective(tok, cfg, planner.spec), planner, inputs, targets, steps=40, term="route_aux")
     assert last < 0.2 * first

@@ -112,11 +112,21 @@ def test_loss_curve_holds_every_step_and_the_weighted_total(straight_run):
     out, result = straight_run
     rows = curve(out / "loss_curve.csv")
     assert [int(r["step"]) for r in rows] == list(range(8))  # 0-based, as MLflow's steps
-    assert list(rows[0]) == ["step", "dlm", "sap", "field", "total"]
+    assert list(rows[0]) == ["step", "dlm", "field", "sap", "total"]  # L_sup's order (pipeline.losses.LOSS_TERMS)
     for r in rows:  # the defaults: lambda_sap 0.5, lambda_field 0.1
         total = float(r["dlm"]) + 0.5 * float(r["sap"]) + 0.1 * float(r["field"])
         assert float(r["total"]) == pytest.approx(total, rel=1e-4)
     assert result.metrics["train"]["last"]["total"] == pytest.approx(float(rows[-1]["total"]), rel=1e-5)
+
+
+def test_a_loss_curve_recorded_in_another_term_order_resumes_column_by_column(tmp_path):
+    from pipeline.training.callbacks import LossCurve
+
+    curve_ = LossCurve(tmp_path / "c.csv", ["dlm", "field", "sap", "total"])
+    curve_.load_state_dict({"terms": ["dlm", "sap", "field", "total"], "rows": [[0, 1.0, 2.0, 3.0, 4.0]]})
+    assert curve_.rows == [[0, 1.0, 3.0, 2.0, 4.0]]
+    with pytest.raises(ValueError, match="loss.use_"):
+        curve_.load_state_dict({"terms": ["dlm", "total"], "rows": []})
 
 
 def test_dlm_only_run_has_only_its_terms(data_dir, tmp_path):
@@ -131,7 +141,7 @@ def test_route_aux_run_logs_its_term_in_the_total(data_dir, tmp_path):
     result = train_sft(config(data_dir, tmp_path, "model.route_aux_points=4", "loss.lambda_route_aux=0.5",
                               "train.max_steps=2"), tracking=False)
     rows = curve(tmp_path / "loss_curve.csv")
-    assert list(rows[0]) == ["step", "dlm", "sap", "field", "route_aux", "total"]
+    assert list(rows[0]) == ["step", "dlm", "field", "sap", "route_aux", "total"]
     for r in rows:
         total = float(r["dlm"]) + 0.5 * float(r["sap"]) + 0.1 * float(r["field"]) + 0.5 * float(r["route_aux"])
         assert float(r["total"]) == pytest.approx(total, rel=1e-4)

@@ -21,7 +21,8 @@ from data_prep.shards import MANIFEST, join_location, read_manifest
 from data_prep.stream import endless_samples, training_stream
 from pipeline.config import Config
 from pipeline.errors import ConfigError
-from pipeline.losses import SupervisedTargets, TargetBuilder
+from pipeline.losses import SupervisedTargets
+from pipeline.targets import TargetBuilder
 from pipeline.model.inputs import PlannerInputs, inputs_from_samples
 from pipeline.scene import Sample
 from pipeline.training.mirror import mirror_some, symmetric_rig

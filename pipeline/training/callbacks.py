@@ -37,10 +37,11 @@ class LossCurve(L.Callback):
         return {"terms": self.terms, "rows": self.rows}
 
     def load_state_dict(self, state: dict) -> None:
-        if state["terms"] != self.terms:
+        if sorted(state["terms"]) != sorted(self.terms):
             raise ValueError(f"loss curve: the checkpoint records terms {state['terms']}, this run has {self.terms} "
                              "(loss.use_* differ from the checkpoint's)")
-        self.rows = [list(r) for r in state["rows"]]
+        column = [1 + state["terms"].index(t) for t in self.terms]  # older checkpoints list the terms in another order
+        self.rows = [[r[0], *(r[c] for c in column)] for r in state["rows"]]
 
     def write(self, trainer: L.Trainer) -> None:
         if not trainer.is_global_zero:

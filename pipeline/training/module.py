@@ -19,16 +19,14 @@ import torch
 from torch import nn
 from torchmetrics.aggregation import MeanMetric
 
-from pipeline.losses import SupervisedObjective
+from pipeline.losses import TOTAL, SupervisedObjective
 from pipeline.model.planner import build_planner
 from pipeline.tokens import ACTION_TOKENS
 from pipeline.training.batches import Batch
 from pipeline.config import config_from_dict
 from pipeline.training.schedule import warmup_cosine
 
-# loss-curve / metric name -> key in the objective's output
-LOSS_TERMS = {"total": "loss", "dlm": "dlm", "sap": "sap", "field": "field", "route_aux": "route_aux"}
-_ACCURACIES = ("dlm_acc", "sap_acc")
+_ACCURACIES = {"dlm": "dlm_acc", "sap": "sap_acc"}  # a term -> the token accuracy of its block
 _ONE_SHOT = ("token_acc", "ade_m", "fde_m", "expert_clamped")
 _STREAMS = {"train": 0, "dropout": 1, "val": 2}
 
@@ -45,13 +43,11 @@ class PlannerModule(L.LightningModule):
         self.save_hyperparameters(logger=False)  # the full config, for load_planner; MLflow gets it flattened
         self.cfg = config_from_dict(config)
         self.model = build_planner(self.cfg)
-        self.objective = SupervisedObjective(self.model.tokenizer, self.cfg.loss)
-        loss = self.cfg.loss
-        enabled = {"total": True, "dlm": loss.use_dlm, "sap": loss.use_sap, "field": loss.use_field,
-                   "route_aux": self.model.route_aux is not None, "dlm_acc": loss.use_dlm, "sap_acc": loss.use_sap}
-        # the loss curve's columns: the enabled terms, the total last
-        self.loss_terms = [n for n in LOSS_TERMS if enabled[n] and n != "total"] + ["total"]
-        names = [n for n in (*LOSS_TERMS, *_ACCURACIES) if enabled[n]] + list(_ONE_SHOT)
+        self.objective = SupervisedObjective(self.model.tokenizer, self.cfg.loss, self.model.spec)
+        # the loss curve's columns: the active terms in the order L_sup sums them, the total last
+        self.loss_terms = [t.name for t in self.objective.terms] + [TOTAL]
+        self.accuracies = [_ACCURACIES[t.name] for t in self.objective.terms if t.name in _ACCURACIES]
+        names = [*self.loss_terms, *self.accuracies, *_ONE_SHOT]
         self.val_means = nn.ModuleDict({n: MeanMetric() for n in names})
 
     def _generator(self, stream: str, step: int) -> torch.Generator:
@@ -63,14 +59,14 @@ class PlannerModule(L.LightningModule):
 
     def training_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
         out = self.objective(self.model, batch.inputs, batch.targets, self._generator("train", self.global_step))
-        terms = {name: out[key].detach() for name, key in LOSS_TERMS.items() if key in out}
+        terms = {name: out[name].detach() for name in self.loss_terms}
         logged = {f"train/{k}": v for k, v in terms.items()}
-        logged.update({f"train/{k}": out[k].detach() for k in _ACCURACIES if k in out})
+        logged.update({f"train/{k}": out[k].detach() for k in self.accuracies})
         logged["train/lr"] = float(self.lr_schedulers().get_last_lr()[0])
         self.log_dict(logged, on_step=True, on_epoch=False, batch_size=batch.size)
-        self.log("loss", terms["total"], on_step=True, on_epoch=False, prog_bar=True, logger=False,
+        self.log("loss", terms[TOTAL], on_step=True, on_epoch=False, prog_bar=True, logger=False,
                  batch_size=batch.size)
-        return {"loss": out["loss"], "terms": terms}
+        return {"loss": out[TOTAL], "terms": terms}
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         grads = [p.grad for p in self.parameters() if p.grad is not None]
@@ -102,7 +98,7 @@ class PlannerModule(L.LightningModule):
         for name in self.val_means:
             if name in _ONE_SHOT:
                 continue
-            value = out[LOSS_TERMS.get(name, name)]
+            value = out[name]
             weight = batch.targets.field_valid.sum() if name == "field" else batch.size
             if name != "field" or weight > 0:
                 self.val_means[name].update(value, weight)
