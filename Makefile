@@ -9,7 +9,7 @@ export SDL_VIDEODRIVER := dummy
 export SDL_AUDIODRIVER := dummy
 export MPLCONFIGDIR := $(CURDIR)/.cache/matplotlib
 
-.PHONY: env repro test test-slow bench clean-env params
+.PHONY: env repro check test test-slow bench clean-env params
 
 env: $(VENV)/.installed
 
@@ -21,6 +21,12 @@ $(VENV)/.installed: pyproject.toml
 
 repro: env
 	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc repro
+
+# What CI runs (.ci/run): the linter, the layering and DVC-deps checks, then the tests.
+check: env
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q tests/test_layers.py
+	$(PY) -m pytest -q --ignore=tests/test_layers.py
 
 test: env
 	$(PY) -m pytest -q

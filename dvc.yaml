@@ -6,13 +6,24 @@ plots:
       x: step
       y:
         ${train.out}/loss_curve.csv: [dlm, field, sap, route_aux, total]
+# Each stage's deps cover every file its command imports (tests/test_layers.py walks the imports and holds it),
+# so `dvc repro` never reuses a result of other code.
 stages:
   prepare:
     cmd: python -m stages.prepare
     deps:
       - data_prep
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
       - pipeline/scene.py
-      - pipeline/pdms/observation.py
+      - pipeline/tracking.py
+      - pipeline/model/__init__.py
+      - pipeline/model/spec.py
+      - pipeline/pdms
+      - stages/__init__.py
+      - stages/common.py
       - stages/prepare.py
     params:
       - data
@@ -22,8 +33,21 @@ stages:
     cmd: python -m stages.baselines
     deps:
       - ${data.out}
+      - data_prep/__init__.py
+      - data_prep/shards.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/tracking.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/baselines.py
+      - pipeline/model/__init__.py
+      - pipeline/model/spec.py
       - pipeline/pdms
-      - pipeline/evaluation
+      - stages/__init__.py
+      - stages/common.py
       - stages/baselines.py
     params:
       - pdms
@@ -39,11 +63,22 @@ stages:
     deps:
       - ${eval.checkpoint}
       - ${data.out}
-      - pipeline/evaluation
+      - data_prep/__init__.py
+      - data_prep/shards.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/tracking.py
+      - pipeline/devices.py
+      - pipeline/tokens.py
       - pipeline/decode
+      - pipeline/evaluation
       - pipeline/model
       - pipeline/pdms
-      - pipeline/tokens.py
+      - stages/__init__.py
+      - stages/common.py
       - stages/evaluate.py
     params:
       - decode
@@ -77,11 +112,20 @@ stages:
     deps:
       - ${export.checkpoint}
       - ${data.out}
+      - data_prep/__init__.py
+      - data_prep/shards.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/tracking.py
+      - pipeline/tokens.py
       - pipeline/decode
       - pipeline/deploy
       - pipeline/model
-      - pipeline/tokens.py
-      - pipeline/training/checkpoint.py
+      - stages/__init__.py
+      - stages/common.py
       - stages/export.py
     params:
       - export
@@ -97,12 +141,26 @@ stages:
     deps:
       - ${rl.checkpoint}
       - ${data.out}
+      - data_prep/__init__.py
+      - data_prep/shards.py
+      - data_prep/stream.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/tracking.py
+      - pipeline/devices.py
+      - pipeline/tokens.py
       - pipeline/decode
+      - pipeline/evaluation
       - pipeline/model
       - pipeline/pdms
       - pipeline/rl
-      - pipeline/tokens.py
+      - pipeline/training/__init__.py
       - pipeline/training/checkpoint.py
+      - stages/__init__.py
+      - stages/common.py
       - stages/rl.py
     params:
       - rl
@@ -124,13 +182,22 @@ stages:
     cmd: python -m stages.sft
     deps:
       - ${data.out}
+      - data_prep/__init__.py
       - data_prep/shards.py
       - data_prep/stream.py
-      - pipeline/losses.py
-      - pipeline/model
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
       - pipeline/scene.py
+      - pipeline/tracking.py
+      - pipeline/losses.py
+      - pipeline/targets.py
       - pipeline/tokens.py
+      - pipeline/model
       - pipeline/training
+      - stages/__init__.py
+      - stages/common.py
       - stages/sft.py
     params:
       - model

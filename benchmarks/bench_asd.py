@@ -58,7 +58,8 @@ def main() -> None:
         "checkpoint": args.checkpoint, "data": args.data, "frames": args.frames,
         "decode": {"s_draft": decode.s_draft, "k_edit": decode.k_edit, "lite_k_edit": decode.lite_k_edit},
         "latency_ms_median": {"full_step": full, "lite_step": lite, "alternating_mean": (full + lite) / 2},
-        "latency_ms_p90": {"full_step": float(np.percentile(full_ms, 90)), "lite_step": float(np.percentile(lite_ms, 90))},
+        "latency_ms_p90": {"full_step": float(np.percentile(full_ms, 90)),
+                           "lite_step": float(np.percentile(lite_ms, 90))},
         "machine": {**machine_record(load_at_start), "torch_threads": 1},
     }
     print(f"latency per frame (median, one thread): full step {full:.1f} ms, lite step {lite:.1f} ms, "

@@ -89,11 +89,13 @@ def main() -> None:
                 for g in candidate_groups(s, rng, args.many_groups)]
 
     n_many = args.scenes * args.many_groups
-    one_wall = min(timed(lambda w=workload(): score_many(w, processes=1), repeats=1)[0] for _ in range(2))
-    two_wall, _ = timed(lambda w=workload(): score_many(w, processes=2), repeats=1)
+    one_wall = min(timed(lambda w=workload(): score_many(w, processes=1), repeats=1)[0]  # noqa: B008 (a fresh one)
+                   for _ in range(2))
+    two_wall, _ = timed(lambda w=workload(): score_many(w, processes=2), repeats=1)  # noqa: B008
     with ScoringPool(2) as pool:
         pool.score_many(items[:4])  # workers started, imports done; these scenes are not timed below
-        warm_two_wall = min(timed(lambda w=workload(): pool.score_many(w), repeats=1)[0] for _ in range(2))
+        warm_two_wall = min(timed(lambda w=workload(): pool.score_many(w), repeats=1)[0]  # noqa: B008
+                            for _ in range(2))
 
     result = {
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),

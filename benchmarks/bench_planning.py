@@ -15,8 +15,8 @@ outputs/benchmarks/planning.json
 
 from __future__ import annotations
 
-import dataclasses
 import argparse
+import dataclasses
 import os
 import platform
 import tempfile

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import ray
-
 from machine_record import machine_record
+
 from pipeline.config import load_config
 from pipeline.io import atomic_write_json
 from pipeline.pdms import Scorer

@@ -25,16 +25,16 @@ from pathlib import Path
 import numpy as np
 import ray
 import torch
-
 from machine_record import machine_record
+
 from pipeline.config import load_config
 from pipeline.devices import resolve_device
 from pipeline.io import atomic_write_json
+from pipeline.model.checkpoint import load_planner
 from pipeline.pdms import Scorer
 from pipeline.rl.ray_runtime import connect, isolated_ray_env
 from pipeline.rl.rewards import RewardPool
 from pipeline.rl.train import rl_step, step_generator, train_scenes, trainer_threads
-from pipeline.model.checkpoint import load_planner
 
 REPO = Path(__file__).resolve().parent.parent
 OUT = REPO / "outputs" / "benchmarks" / "rl.json"

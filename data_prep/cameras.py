@@ -115,7 +115,7 @@ class Rig:
     max_distance: float
 
     @staticmethod
-    def from_config(cfg: RenderConfig) -> "Rig":
+    def from_config(cfg: RenderConfig) -> Rig:
         s = cfg.supersample
         return Rig(
             width=cfg.width * s,
@@ -166,7 +166,7 @@ class GroundLayer:
     lines: np.ndarray  # shapely LineStrings of lane boundaries
 
     @staticmethod
-    def from_map(map_data: MapData) -> "GroundLayer":
+    def from_map(map_data: MapData) -> GroundLayer:
         drivable = [p for p in map_data.polygons if p.type in DRIVABLE_POLYGON_TYPES and len(p.exterior) >= 3]
         surfaces = _object_array([shapely.Polygon(np.asarray(p.exterior, np.float64)) for p in drivable])
         invalid = ~shapely.is_valid(surfaces)

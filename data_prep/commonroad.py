@@ -40,16 +40,30 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import savgol_filter
 
-from data_prep.builder import FUTURE_FRAMES, HISTORY_FRAMES, GlobalScene, Track, box_corners, build_sample, \
-    ego_params_from_box
+from data_prep.builder import (
+    FUTURE_FRAMES,
+    HISTORY_FRAMES,
+    GlobalScene,
+    Track,
+    box_corners,
+    build_sample,
+    ego_params_from_box,
+)
 from data_prep.commonroad_windows import WindowFile, traffic_windows
-from data_prep.commonroad_xml import OBSTACLE_TYPE_MAP, VEHICLE_TYPES, XmlObstacle, XmlScenario, XmlTraffic, \
-    read_scenario, read_traffic
-from data_prep.skips import SkipReport
-from pipeline.errors import DataError
+from data_prep.commonroad_xml import (
+    OBSTACLE_TYPE_MAP,
+    VEHICLE_TYPES,
+    XmlObstacle,
+    XmlScenario,
+    XmlTraffic,
+    read_scenario,
+    read_traffic,
+)
 from data_prep.geometry import wrap_angle
 from data_prep.lanelets import MapExtent, lanelet_map, map_extent
+from data_prep.skips import SkipReport
 from pipeline.config import CommonRoadConfig, Config
+from pipeline.errors import DataError
 from pipeline.scene import AGENT_DT, Sample
 
 SOURCE = "commonroad"

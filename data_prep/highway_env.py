@@ -28,15 +28,15 @@ from __future__ import annotations
 import contextlib
 import os
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 import shapely
 
 from data_prep.builder import GlobalScene, Track, build_sample
-from data_prep.skips import SkipReport
 from data_prep.highway_map import MIRROR, road_map
+from data_prep.skips import SkipReport
 from pipeline.config import Config, HighwayEnvConfig
 from pipeline.errors import ConfigError
 from pipeline.scene import DRIVABLE_POLYGON_TYPES, EgoParams, MapData, Sample

@@ -154,8 +154,8 @@ def _lanelet_polygon(path: str, ll: XmlLanelet) -> shapely.Polygon:
                         f"as many points as leftBound ({len(ll.left)}), got {len(ll.right)}", reason="bad_lanelet")
     poly = shapely.Polygon(np.vstack([ll.left, ll.right[::-1]]))
     if not poly.is_valid or poly.area <= 0:
-        raise DataError(path, f"{where}/leftBound",
-                        f"left and right bounds that enclose an area without crossing ({shapely.is_valid_reason(poly)})",
+        raise DataError(path, f"{where}/leftBound", "left and right bounds that enclose an area without crossing "
+                        f"({shapely.is_valid_reason(poly)})",
                         reason="bad_lanelet")
     return poly
 

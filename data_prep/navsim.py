@@ -18,12 +18,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from data_prep.skips import SkipReport
-from pipeline.errors import DataError
 from data_prep.navsim_logs import CURRENT, WINDOW, Frame, load_log, parse_frame, scene_windows
 from data_prep.navsim_scene import build_sample
 from data_prep.nuplan_map import LOCATION_ALIASES, load_map, map_file
+from data_prep.skips import SkipReport
 from pipeline.config import Config
+from pipeline.errors import DataError
 from pipeline.scene import Sample
 
 SOURCE = "navsim"

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from pipeline.errors import DataError
 from data_prep.navsim_logs import CAMERAS, Frame
 from pipeline.config import RenderConfig
+from pipeline.errors import DataError
 
 
 def load_image(path: Path, field: str, width: int, height: int) -> np.ndarray:

@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from pipeline.errors import DataError
 from data_prep.geometry import points_to_local, poses_to_local, rotate, wrap_angle
 from data_prep.navsim_cameras import load_cameras
 from data_prep.navsim_logs import CURRENT, FRAME_DT, Frame
@@ -29,10 +28,20 @@ from data_prep.nuplan_map import NuplanMap
 from data_prep.nuplan_route import intersection_turn, plan_route
 from data_prep.route import instruction
 from pipeline.config import RenderConfig
+from pipeline.errors import DataError
 from pipeline.pdms.observation import interpolate_track
 from pipeline.scene import (
-    AGENT_DT, AGENT_FRAMES, FUTURE_STEPS, HISTORY_STEPS, LANE_POLYGON_TYPES, Agents, EgoParams, Lane, MapData,
-    MapPolygon, Sample,
+    AGENT_DT,
+    AGENT_FRAMES,
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    LANE_POLYGON_TYPES,
+    Agents,
+    EgoParams,
+    Lane,
+    MapData,
+    MapPolygon,
+    Sample,
 )
 
 MAP_RADIUS = 100.0  # metres around the ego centre, as the metric cache

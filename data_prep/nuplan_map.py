@@ -36,9 +36,9 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from pipeline.errors import DataError
 from data_prep.nuplan_gpkg import FeatureTable, connect, read_attribute, read_features, srs_epsg
 from data_prep.nuplan_utm import lonlat_to_utm, utm_zone_of_epsg
+from pipeline.errors import DataError
 
 MAP_VERSION = "nuplan-maps-v1.0"
 WGS84_EPSG = 4326

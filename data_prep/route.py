@@ -4,9 +4,9 @@ Route = the lanes the ego actually drives through over its window (t0 - 1.5 s ..
 map matching: a Viterbi path over the lanes near each 10 Hz position (cost: offset from the centreline plus
 heading error), where moving to a successor is free, a lane change costs LANE_CHANGE_COST_M (so noise near
 a boundary cannot make the route flicker between lanes) and a move the graph does not link costs
-JUMP_COST_M (a missing neighbour link in the map, or a vehicle turning off its lane's path mid-junction: on
-NGSIM, 53 of the 9,487 sample windows cannot be chained without one). The route is then extended along the straightest successors so that
-progress can be measured well past the 4 s horizon.
+JUMP_COST_M (a missing neighbour link in the map, or a vehicle turning off its lane's path mid-junction; a few
+NGSIM windows cannot be chained without one, docs/data.md). The route is then extended along the straightest
+successors so that progress can be measured well past the 4 s horizon.
 
 Centreline: the matched lanes' centrelines joined end to start; at a lane change (or a jump) the route
 leaves the old lane and joins the new one over a straight transition of LANE_CHANGE_SECONDS of travel

@@ -14,7 +14,8 @@ from __future__ import annotations
 import functools
 import itertools
 import random
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import webdataset as wds
 

@@ -101,8 +101,8 @@ class CommonRoadConfig:
             value = getattr(self, key)
             _require(value > self.smoothing_order and value % 2 == 1, f"data.commonroad.{key}",
                      f"an odd window longer than smoothing_order ({self.smoothing_order})", value)
-        _require(0.0 <= self.test_window_fraction <= 1.0, "data.commonroad.test_window_fraction", "a fraction in [0, 1]",
-                 self.test_window_fraction)
+        _require(0.0 <= self.test_window_fraction <= 1.0, "data.commonroad.test_window_fraction",
+                 "a fraction in [0, 1]", self.test_window_fraction)
 
 
 @dataclass(frozen=True)
@@ -189,7 +189,8 @@ def _model_config_fields() -> list[tuple[str, Any, Any]]:
     """model.size, then one Optional override per ModelSpec field (None: the preset's value)."""
     hints = get_type_hints(ModelSpec)
     return [("size", ModelSize, field(default=ModelSize.tiny)),
-            *((f.name, Optional[hints[f.name]], field(default=None)) for f in dataclasses.fields(ModelSpec))]
+            *((f.name, Optional[hints[f.name]], field(default=None))  # noqa: UP045 (OmegaConf 2.3 reads Optional)
+              for f in dataclasses.fields(ModelSpec))]
 
 
 def _model_config_post_init(self) -> None:
@@ -199,7 +200,8 @@ def _model_config_post_init(self) -> None:
 
 def _model_spec(self) -> ModelSpec:
     """The preset named by `size` with the fields this section sets; `custom` takes every field from here."""
-    overrides = {f.name: getattr(self, f.name) for f in dataclasses.fields(ModelSpec) if getattr(self, f.name) is not None}
+    overrides = {f.name: getattr(self, f.name) for f in dataclasses.fields(ModelSpec)
+                 if getattr(self, f.name) is not None}
     if self.size == ModelSize.custom:
         missing = [f.name for f in dataclasses.fields(ModelSpec) if f.name not in overrides]
         if missing:
@@ -495,7 +497,7 @@ def _load_yaml(path: Path, what: str) -> Any:
         raise ConfigError(f"{path}: not valid YAML ({what}): {e}") from None
 
 
-def _build(merged: DictConfig) -> "Config":
+def _build(merged: DictConfig) -> Config:
     try:
         return OmegaConf.to_object(merged)  # type: ignore[return-value]
     except OmegaConfBaseException as e:

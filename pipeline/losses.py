@@ -19,8 +19,8 @@ from Samples in the data loader by pipeline.targets; the field loss never forms 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -192,7 +192,7 @@ class SupervisedTargets:
     route_xy: torch.Tensor | None = None  # (B, K, 2) float32 route points in metres (None: no auxiliary route head)
     route_valid: torch.Tensor | None = None  # (B, K) bool: the point lies on the route
 
-    def to(self, device: torch.device | str) -> "SupervisedTargets":
+    def to(self, device: torch.device | str) -> SupervisedTargets:
         move = lambda t: None if t is None else t.to(device)  # noqa: E731
         return SupervisedTargets(*(move(getattr(self, f)) for f in self.__dataclass_fields__))
 

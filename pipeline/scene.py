@@ -59,7 +59,7 @@ class Agents:
     valid: np.ndarray  # (A, T) bool: the object exists (is observed) at that frame
 
     @staticmethod
-    def empty(frames: int = AGENT_FRAMES) -> "Agents":
+    def empty(frames: int = AGENT_FRAMES) -> Agents:
         return Agents(
             tokens=[],
             types=np.zeros(0, np.int8),

@@ -6,7 +6,7 @@ route points. The rasterizer tests cell centres coarse to fine; the cost field i
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import shapely

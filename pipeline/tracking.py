@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from pipeline.config import Config, flat_params
 
@@ -19,7 +19,7 @@ def tracking_uri(cfg: Config) -> str:
 
 
 @contextlib.contextmanager
-def start_run(cfg: Config, stage: str, tags: dict | None = None) -> Iterator["object"]:
+def start_run(cfg: Config, stage: str, tags: dict | None = None) -> Iterator[object]:
     """Open an MLflow run named after the stage, with every config value logged as a param."""
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     import mlflow

@@ -12,8 +12,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from data_prep.shards import read_manifest, read_samples
-from pipeline.evaluation.baselines import BASELINE_LABELS, evaluate_baselines, markdown_table
 from pipeline.config import Config
+from pipeline.evaluation.baselines import BASELINE_LABELS, evaluate_baselines, markdown_table
 from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.tracking import start_run
 from stages.common import parse_args

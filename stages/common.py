@@ -4,8 +4,8 @@ one-line error."""
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 from pipeline.config import Config, load_config
 from pipeline.errors import ConfigError

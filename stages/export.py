@@ -1,6 +1,7 @@
 """Stage `export`: the trained planner as ONNX graphs, checked against the checkpoint on test scenes.
 
-    python -m stages.export [key=value ...]      e.g. export.checkpoint=outputs/rl/last.ckpt export.out=outputs/export_rl
+    python -m stages.export [recipe.yaml ...] [key=value ...]
+                            e.g. export.checkpoint=outputs/rl/last.ckpt export.out=outputs/export_rl
 
 Writes prompt.onnx and actions.onnx (pipeline.deploy) and parity.json under export.out: the largest logit and
 K/V differences and the fraction of identical goals, drafts and final plans (greedy, export.n_goals goals) on
@@ -41,8 +42,8 @@ def main(argv: list[str] | None = None) -> None:
             raise ValueError(f"{cfg.data.out}: the test split has no samples to check the export on")
     from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
     from pipeline.io import atomic_write_json
-    from pipeline.model.inputs import inputs_from_samples
     from pipeline.model.checkpoint import load_planner
+    from pipeline.model.inputs import inputs_from_samples
 
     with exit_on((ValueError, FileNotFoundError), 2):
         planner, _ = load_planner(cfg.export.checkpoint, map_location="cpu")

@@ -13,17 +13,17 @@ import contextlib
 import os
 import sys
 import time
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Iterator
+from typing import Any
 
 from tqdm import tqdm
 
 from data_prep import shards, sources
 from data_prep.skips import SkipReport
-from pipeline.errors import DataError
 from pipeline.config import Config, to_dict
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, DataError
 from stages.common import exit_on, parse_args
 
 

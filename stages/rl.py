@@ -15,8 +15,8 @@ import time
 
 import torch
 
-from pipeline.errors import DataError
 from pipeline.devices import resolve_device
+from pipeline.errors import DataError
 from pipeline.rl.rollout import rollout_decode_config
 from pipeline.rl.train import train, trainer_threads
 from stages.common import exit_on, parse_args

@@ -10,8 +10,7 @@ data's content hash to MLflow.
 
 from __future__ import annotations
 
-from pipeline.errors import DataError
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, DataError
 from pipeline.training.fit import train_sft
 from stages.common import exit_on, parse_args
 

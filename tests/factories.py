@@ -117,7 +117,8 @@ def training_samples() -> list[Sample]:
     return [driving_sample(i, "train" if i < TRAIN_SAMPLES else "test") for i in range(TRAIN_SAMPLES + TEST_SAMPLES)]
 
 
-def write_shards(directory: Path, samples: list[Sample], per_shard: int = PER_SHARD, config: dict | None = None) -> Path:
+def write_shards(directory: Path, samples: list[Sample], per_shard: int = PER_SHARD,
+                 config: dict | None = None) -> Path:
     """A prepared folder (shards and a manifest recording `config`) holding `samples`, each in its meta's split."""
     with shards.DatasetWriter(directory, per_shard) as writer:
         for s in samples:

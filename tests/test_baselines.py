@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from data_prep.shards import DatasetWriter, encode_sample
-from pipeline.evaluation.baselines import BASELINE_LABELS, BASELINES, baseline_plans, evaluate_baselines, markdown_table
 from pipeline.config import PDMSConfig, load_config
+from pipeline.evaluation.baselines import BASELINE_LABELS, BASELINES, baseline_plans, evaluate_baselines, markdown_table
 from pipeline.pdms import Scorer
 from pipeline.pdms.synthetic import ObjectSpec, straight_road
 
@@ -62,7 +62,7 @@ def test_markdown_table_rows_in_label_order():
     summary = {k: {m: 1.0 for m in ("nc", "dac", "ttc", "c", "ep", "pdms")} for k in BASELINES}
     lines = markdown_table(summary, BASELINE_LABELS).splitlines()
     assert lines[0].startswith("| Method | NC | DAC | TTC | C | EP | PDMS |")
-    assert [l.split("|")[1].strip() for l in lines[2:]] == list(BASELINE_LABELS.values())
+    assert [line.split("|")[1].strip() for line in lines[2:]] == list(BASELINE_LABELS.values())
 
 
 def test_stage_writes_metrics_table_and_mlflow_run(tmp_path):

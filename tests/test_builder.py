@@ -292,7 +292,8 @@ def test_instruction_words():
     assert instruction(COMMAND_LEFT, "left", None) == "change lanes to the left"  # the bend is the change itself
     assert instruction(COMMAND_STRAIGHT, "right", None) == "change lanes to the right, then go straight"
     assert instruction(COMMAND_RIGHT, None, None) == "follow the road to the right"
-    assert instruction(COMMAND_RIGHT, "left", "right") == "change lanes to the left, then turn right at the intersection"
+    assert (instruction(COMMAND_RIGHT, "left", "right")
+            == "change lanes to the left, then turn right at the intersection")
     assert instruction(COMMAND_UNKNOWN, None, None) == "drive on, no route given"
 
 

@@ -12,10 +12,10 @@ import shapely
 
 from data_prep import commonroad as cr
 from data_prep.commonroad_xml import read_scenario, traffic_signature
-from data_prep.skips import SkipReport
-from pipeline.errors import DataError
 from data_prep.lanelets import lanelet_map
+from data_prep.skips import SkipReport
 from pipeline.config import load_config
+from pipeline.errors import DataError
 from pipeline.scene import DRIVABLE_POLYGON_TYPES
 
 
@@ -103,7 +103,8 @@ def test_parse_2018b(tmp_path):
     np.testing.assert_allclose(ll["1"].left, [[0, 3.5], [100, 3.5]])
     np.testing.assert_allclose(ll["1"].right, [[0, 0], [100, 0]])
     assert ll["1"].successors == ["3"] and ll["3"].predecessors == ["1"]
-    assert (ll["2"].adj_left, ll["2"].adj_left_same, ll["2"].adj_right, ll["2"].adj_right_same) == ("5", False, "1", True)
+    assert ((ll["2"].adj_left, ll["2"].adj_left_same, ll["2"].adj_right, ll["2"].adj_right_same)
+            == ("5", False, "1", True))
     assert ll["1"].speed_limit == pytest.approx(13.4112) and ll["2"].speed_limit is None
     (o,) = scn.obstacles
     assert (o.id, o.type, o.length, o.width, o.static) == ("10", "car", 4.5, 1.8, False)
@@ -331,7 +332,8 @@ def test_real_expert_stays_in_the_drivable_area(real_samples):
     for name, samples in real_samples.items():
         assert len(samples) > 30, name
         for s in samples:
-            drivable = shapely.union_all([shapely.Polygon(p.exterior) for p in s.map.polygons_of(DRIVABLE_POLYGON_TYPES)])
+            drivable = shapely.union_all([shapely.Polygon(p.exterior)
+                                          for p in s.map.polygons_of(DRIVABLE_POLYGON_TYPES)])
             d = s.meta["ego"]["rear_axle_to_center"]
             centre = s.expert[:, :2] + d * np.stack([np.cos(s.expert[:, 2]), np.sin(s.expert[:, 2])], 1)
             assert shapely.contains_xy(drivable, centre[:, 0], centre[:, 1]).all(), s.key

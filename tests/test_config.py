@@ -10,8 +10,18 @@ import pytest
 from omegaconf import OmegaConf
 
 from pipeline.config import (
-    DEFAULT_PARAMS, Baseline, Config, DecodeConfig, ModelConfig, OnError, Schedule, TrainConfig, config_from_dict,
-    flat_params, load_config, to_dict,
+    DEFAULT_PARAMS,
+    Baseline,
+    Config,
+    DecodeConfig,
+    ModelConfig,
+    OnError,
+    Schedule,
+    TrainConfig,
+    config_from_dict,
+    flat_params,
+    load_config,
+    to_dict,
 )
 from pipeline.errors import ConfigError
 from pipeline.model.spec import PRESETS
@@ -49,7 +59,8 @@ def test_bad_override_names_the_key(override, key):
     ("model.size=huge", "model.size", "tiny, paper, custom"),
 ])
 def test_a_choice_outside_its_enum_fails_at_merge_naming_the_key_and_the_choices(override, key, choices):
-    with pytest.raises(ConfigError, match=rf"override '{override}': bad setting '{key}'.*expected one of \[{choices}\]"):
+    expected = rf"override '{override}': bad setting '{key}'.*expected one of \[{choices}\]"
+    with pytest.raises(ConfigError, match=expected):
         load_config([override])
 
 

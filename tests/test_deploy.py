@@ -120,7 +120,8 @@ def test_stage_exports_a_checkpoint_checks_it_on_test_scenes_and_logs_to_mlflow(
     main([*args, "export.check_scenes=8", "export.n_goals=2"])
     report = json.loads((out / "parity.json").read_text())
     assert report["scenes"] == 3 and report["n_goals"] == 2  # the test split holds 3 of the 4 scenes
-    assert report["final_tokens_equal"] == 1.0 and report["bytes"]["prompt.onnx"] == (out / "prompt.onnx").stat().st_size
+    assert report["final_tokens_equal"] == 1.0
+    assert report["bytes"]["prompt.onnx"] == (out / "prompt.onnx").stat().st_size
 
     import mlflow
 

@@ -8,17 +8,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.evaluation.compare import read_scenes
 from pipeline.config import Config, DecodeConfig, EvalConfig
-from pipeline.evaluation.evaluate import _TopScenes, evaluate, table
 from pipeline.evaluation.baselines import BASELINES, METRICS
-from pipeline.evaluation.sweeps import sweep_draft_edit, sweep_goals
-from pipeline.evaluation.report import SWEEP_FILES, first_samples, run_report
-from pipeline.pdms import Scorer, constant_velocity_trajectory
+from pipeline.evaluation.compare import read_scenes
+from pipeline.evaluation.evaluate import _TopScenes, evaluate, table
 from pipeline.evaluation.figures import bev, box_corners, view_extent
+from pipeline.evaluation.report import SWEEP_FILES, first_samples, run_report
+from pipeline.evaluation.sweeps import sweep_draft_edit, sweep_goals
+from pipeline.pdms import Scorer, constant_velocity_trajectory
 from tests import factories
 from tests.factories import SCENE_TOKENS, stage_inputs
 from tests.factories import road_scenes as scenes
+
 
 def config(tmp_path, **eval_changes) -> Config:
     settings = dict(out=str(tmp_path / "evaluate"), batch_size=3, best_of=3, figures=2, sweep_steps=3,

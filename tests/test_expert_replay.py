@@ -20,8 +20,8 @@ from data_prep import highway_env as he
 from data_prep.builder import box_corners, build_sample
 from data_prep.commonroad_windows import traffic_windows
 from data_prep.commonroad_xml import XmlObstacle, XmlTraffic, read_scenario
-from data_prep.skips import SkipReport
 from data_prep.lanelets import GAP_M, lanelet_map, map_extent
+from data_prep.skips import SkipReport
 from pipeline.config import load_config
 from pipeline.pdms import Scorer
 from pipeline.scene import DRIVABLE_POLYGON_TYPES, LANE_POLYGON_TYPES

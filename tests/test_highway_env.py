@@ -7,8 +7,8 @@ import pytest
 import shapely
 
 from data_prep import highway_env as he
-from data_prep.skips import SkipReport
 from data_prep.highway_map import road_map
+from data_prep.skips import SkipReport
 from pipeline.config import load_config
 from pipeline.errors import ConfigError
 from pipeline.scene import DRIVABLE_POLYGON_TYPES, LANE_POLYGON_TYPES

@@ -6,16 +6,27 @@ import pytest
 import shapely
 import torch
 
-from pipeline.errors import DataError
 from pipeline.config import LossConfig
+from pipeline.errors import DataError
 from pipeline.losses import (
-    LOSS_TERMS, TOTAL, SupervisedObjective, active_terms, arc_lengths, field_log_barrier, field_loss, mask_tokens,
-    perturb, rescale_progress, rotate, route_aux_loss, token_cross_entropy,
+    LOSS_TERMS,
+    TOTAL,
+    SupervisedObjective,
+    active_terms,
+    arc_lengths,
+    field_log_barrier,
+    field_loss,
+    mask_tokens,
+    perturb,
+    rescale_progress,
+    rotate,
+    route_aux_loss,
+    token_cross_entropy,
 )
-from pipeline.targets import DrivableRasterizer, TargetBuilder, dac_cost_field, eroded_drivable
 from pipeline.model.inputs import inputs_from_samples
 from pipeline.model.planner import Planner
 from pipeline.scene import Agents, MapData, MapPolygon, Sample
+from pipeline.targets import DrivableRasterizer, TargetBuilder, dac_cost_field, eroded_drivable
 from pipeline.tokens import TrajectoryTokenizer, headings_from_waypoints
 from tests.factories import ROAD_TOKENS, SMALL_MODEL
 

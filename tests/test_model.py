@@ -6,17 +6,24 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import DataError
 from pipeline.config import ModelConfig, load_config
+from pipeline.decode.protocol import goal_log_posterior
+from pipeline.errors import DataError
 from pipeline.model.backbone import attention_mask
 from pipeline.model.inputs import (
-    PAD, UNK, WORD_IDS, PlannerInputs, cameras_to_float, ego_features, encode_instruction, inputs_from_samples,
+    PAD,
+    UNK,
+    WORD_IDS,
+    PlannerInputs,
+    cameras_to_float,
+    ego_features,
+    encode_instruction,
+    inputs_from_samples,
     route_features,
 )
 from pipeline.model.planner import Planner, build_planner, parameter_counts
 from pipeline.scene import Agents, MapData, Sample
 from pipeline.tokens import ACTION_TOKENS, TrajectoryTokenizer
-from pipeline.decode.protocol import goal_log_posterior
 from tests.factories import SMALL_MODEL, SMALL_TOKENS, random_inputs, small_planner
 
 

@@ -16,15 +16,15 @@ import pytest
 import shapely
 
 from data_prep import navsim, shards
-from data_prep.skips import SkipReport
-from pipeline.errors import DataError
 from data_prep.navsim_logs import CAMERAS, load_log, parse_frame, quaternion_yaw
 from data_prep.navsim_scene import ego_footprint, ego_history
 from data_prep.nuplan_gpkg import gpkg_wkb
 from data_prep.nuplan_map import load_map
 from data_prep.nuplan_route import intersection_turn, plan_route
 from data_prep.nuplan_utm import lonlat_to_utm, utm_to_lonlat
+from data_prep.skips import SkipReport
 from pipeline.config import load_config
+from pipeline.errors import DataError
 from pipeline.scene import AGENT_TYPES, EgoParams
 from tests import navsim_fixture as fx
 

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import PDMS_GOLDEN_DIR
 from pipeline.pdms.aggregate import paired_scores
 from pipeline.pdms.comfort import ComfortFilters
 from pipeline.pdms.constants import COMFORT_TESTS
@@ -21,6 +20,7 @@ from pipeline.pdms.metrics import ProposalMetrics, evaluate
 from pipeline.pdms.scorer import Scorer
 from pipeline.pdms.simulation import simulate
 from pipeline.pdms.trajectory import plan_to_reference
+from tests.conftest import PDMS_GOLDEN_DIR
 
 NAMES = sorted(p.stem for p in PDMS_GOLDEN_DIR.glob("*.json")) or ["(absent)"]  # the fixture skips if absent
 FILTERS = ComfortFilters()

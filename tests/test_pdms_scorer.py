@@ -8,8 +8,8 @@ import pickle
 import numpy as np
 import pytest
 
-from pipeline.errors import DataError
 from pipeline.config import PDMSConfig
+from pipeline.errors import DataError
 from pipeline.pdms import SCORE_KEYS, Scorer, constant_velocity_trajectory, pdm_closed_trajectory, score, score_many
 from pipeline.pdms import constants as C
 from pipeline.pdms.aggregate import batch_scores, paired_scores

@@ -21,9 +21,8 @@ import pytest
 
 from data_prep import shards, sources
 from data_prep.skips import SkipReport
-from pipeline.errors import DataError
 from pipeline.config import load_config, to_dict
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, DataError
 from stages.prepare import main, prepare
 from tests.factories import assert_same, flip_byte, random_sample
 

@@ -7,15 +7,20 @@ import pytest
 import torch
 
 from pipeline.decode.plan import plan
+from pipeline.errors import ConfigError
 from pipeline.rl.objective import (
-    clipped_objective, credited_transitions, goal_conditioned_advantages, group_advantages, k3_kl,
+    clipped_objective,
+    credited_transitions,
+    goal_conditioned_advantages,
+    group_advantages,
+    k3_kl,
 )
 from pipeline.rl.rollout import Rollouts, rollout_decode_config, transition_log_probs
-from pipeline.errors import ConfigError
 from pipeline.tokens import GOAL_POSITIONS
 from tests.factories import config_planner as tiny_planner
 from tests.factories import random_inputs
 from tests.factories import rl_config as tiny_config
+
 
 def recorded_rollouts(cfg, planner, b: int = 3, seed: int = 0) -> Rollouts:
     inputs = random_inputs(planner, b, seed)

@@ -12,12 +12,12 @@ import torch
 
 from data_prep.shards import DatasetWriter, encode_sample
 from pipeline.config import to_dict
+from pipeline.model.checkpoint import load_planner, read_checkpoint
 from pipeline.pdms import Scorer
 from pipeline.pdms.synthetic import busy_road
 from pipeline.rl import train as rl_train
 from pipeline.rl.rollout import sample_rollouts, transition_log_probs
 from pipeline.tokens import GOAL_POSITIONS
-from pipeline.model.checkpoint import load_planner, read_checkpoint
 from tests.factories import config_planner as tiny_planner
 from tests.factories import rl_config as tiny_config
 

@@ -64,7 +64,8 @@ def test_full_frames_are_the_plans_of_plan_cached():
     got = StreamPlanner(planner, ASD).plan(frames, cache)
     ref = plan_cached(planner, cache.select(torch.tensor([0, 1])), ASD)
     assert got.kinds == (FULL, FULL, LITE)
-    assert torch.equal(got.final[:2], ref.final_tokens[:, :, 0]) and torch.equal(got.drafted[:2], ref.drafted_tokens[:, :, 0])
+    assert torch.equal(got.final[:2], ref.final_tokens[:, :, 0])
+    assert torch.equal(got.drafted[:2], ref.drafted_tokens[:, :, 0])
     assert torch.equal(got.valid[:2], ref.goals.valid)
     assert got.valid[2].tolist() == [True, False, False]  # a lite frame's one plan, in slot 0
 

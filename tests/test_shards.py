@@ -13,8 +13,8 @@ import pytest
 from PIL import Image
 
 from data_prep import shards
-from pipeline.errors import DataError
 from data_prep.stream import sample_pipeline, shard_urls, training_stream
+from pipeline.errors import DataError
 from pipeline.scene import Lane, Sample
 from tests.factories import assert_same, flip_byte, random_sample
 

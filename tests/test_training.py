@@ -15,19 +15,25 @@ import torch
 from data_prep import shards
 from pipeline.config import to_dict
 from pipeline.errors import ConfigError
+from pipeline.model.checkpoint import load_planner, read_checkpoint
 from pipeline.model.inputs import inputs_from_samples
 from pipeline.tokens import ACTION_TOKENS
-from pipeline.training.batches import TrainBatches
+from pipeline.training.batches import DropSkips, TrainBatches, unbatched
+from pipeline.training.checkpoint import run_info
 from pipeline.training.datamodule import SFTDataModule
 from pipeline.training.fit import train_sft
-from pipeline.model.checkpoint import load_planner
-from pipeline.training.batches import DropSkips, unbatched
-from pipeline.training.checkpoint import run_info
-from pipeline.model.checkpoint import read_checkpoint
 from pipeline.training.schedule import warmup_cosine
 from tests.factories import (
-    PER_SHARD, TEST_SAMPLES, TRAIN_SAMPLES, driving_sample, settings, small_config, training_samples, write_shards,
+    PER_SHARD,
+    TEST_SAMPLES,
+    TRAIN_SAMPLES,
+    driving_sample,
+    settings,
+    small_config,
+    training_samples,
+    write_shards,
 )
+
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:

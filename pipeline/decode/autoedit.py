@@ -21,7 +21,6 @@ from pipeline.decode.policy import Sampling, choose_tokens
 from pipeline.decode.steps import Step, StepResult
 from pipeline.tokens import ACTION_TOKENS, GOAL_POSITIONS
 
-
 assert GOAL_POSITIONS == (ACTION_TOKENS - 2, ACTION_TOKENS - 1), "the goal is the last waypoint (x8, y8)"
 
 

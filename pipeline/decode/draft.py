@@ -18,7 +18,6 @@ from pipeline.decode.steps import Step, StepResult
 from pipeline.tokens import ACTION_TOKENS, GOAL_POSITIONS
 
 
-
 def initial_tokens(goal_tokens: torch.Tensor, mask_id: int) -> torch.Tensor:
     """(R, 2) goal ids -> (R, 16): [MASK] everywhere but the goal positions."""
     x = torch.full((goal_tokens.shape[0], ACTION_TOKENS), mask_id, dtype=torch.long, device=goal_tokens.device)

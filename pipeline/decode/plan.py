@@ -22,10 +22,10 @@ from pipeline.decode.autoedit import autoedit_steps
 from pipeline.decode.draft import draft_steps, initial_tokens
 from pipeline.decode.goals import Goals, propose_goals
 from pipeline.decode.policy import Sampling
+from pipeline.decode.protocol import CachedPlanner, goal_log_posterior, require_eval_mode
 from pipeline.decode.steps import Rollout, Step, run_steps
 from pipeline.model.inputs import PlannerInputs
 from pipeline.model.kv import PromptCache
-from pipeline.decode.protocol import CachedPlanner, goal_log_posterior, require_eval_mode
 
 
 @dataclass(frozen=True)

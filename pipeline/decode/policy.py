@@ -28,7 +28,7 @@ class Sampling:
             raise ValueError(f"decode.temperature: expected > 0, got {self.temperature}")
 
     @staticmethod
-    def from_config(cfg: DecodeConfig, generator: torch.Generator | None = None) -> "Sampling":
+    def from_config(cfg: DecodeConfig, generator: torch.Generator | None = None) -> Sampling:
         return Sampling(greedy=cfg.greedy, temperature=cfg.temperature, generator=generator)
 
 

@@ -15,8 +15,8 @@ stream, a gap or a frame out of order starts with a full frame. Both kinds give 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -28,7 +28,6 @@ from pipeline.decode.protocol import CachedPlanner
 from pipeline.model.kv import PromptCache
 from pipeline.scene import PLAN_DT, Sample
 from pipeline.tokens import ACTION_TOKENS
-
 
 
 @dataclass(frozen=True)

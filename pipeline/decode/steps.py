@@ -9,8 +9,9 @@ pass, with gradients when the caller wants them (the ratio's numerator).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import torch
 

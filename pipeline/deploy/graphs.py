@@ -70,8 +70,8 @@ def example_inputs(planner: Planner, scenes: int = 2) -> PlannerInputs:
         route = torch.randn(scenes, spec.route_points, ROUTE_FEATURES, generator=g)
         route_valid = torch.ones(scenes, spec.route_points, dtype=torch.bool)
     return PlannerInputs(
-        cameras=torch.randint(0, 256, (scenes, N_FRAMES, N_CAMERAS, spec.image_height, spec.image_width, 3), generator=g,
-                              dtype=torch.uint8),
+        cameras=torch.randint(0, 256, (scenes, N_FRAMES, N_CAMERAS, spec.image_height, spec.image_width, 3),
+                              generator=g, dtype=torch.uint8),
         instruction=torch.randint(2, 20, (scenes, spec.instruction_tokens), generator=g),
         ego=torch.randn(scenes, HISTORY_STEPS, EGO_FEATURES, generator=g), route=route, route_valid=route_valid)
 

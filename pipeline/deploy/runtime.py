@@ -1,5 +1,6 @@
 """The exported graphs under onnxruntime, behind the cached-path interface decoding needs
-(pipeline.decode.protocol), so plan(), the decode schedules and the benchmarks decode through them unchanged. Tensors cross as numpy arrays on the CPU."""
+(pipeline.decode.protocol), so plan(), the decode schedules and the benchmarks decode through them unchanged.
+Tensors cross as numpy arrays on the CPU."""
 
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ class OnnxPlanner:
 
     @classmethod
     def load(cls, folder: str | Path, spec: ModelSpec, tokenizer: TrajectoryTokenizer,
-             threads: int = 0) -> "OnnxPlanner":
+             threads: int = 0) -> OnnxPlanner:
         """The graphs in `folder` (export_onnx's files); `threads` onnxruntime intra-op threads, 0 = its default."""
         folder = Path(folder)
         return cls(_session(folder / PROMPT_FILE, threads), _session(folder / ACTIONS_FILE, threads), spec,

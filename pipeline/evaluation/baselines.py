@@ -6,8 +6,8 @@ each sub-metric averaged on its own, as NAVSIM reports them.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 

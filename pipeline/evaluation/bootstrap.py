@@ -8,8 +8,8 @@ resample, so a cluster counts once however many frames it has. Percentile interv
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

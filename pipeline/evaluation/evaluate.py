@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -28,6 +28,7 @@ from pipeline.model.inputs import inputs_from_samples
 from pipeline.model.kv import PromptCache
 from pipeline.model.planner import Planner
 from pipeline.scene import Sample
+
 
 def method_labels(label: str, best_of: int) -> dict[str, str]:
     """Row key -> the table's row name; `label` names the checkpoint's training regime (SFT, RL, ...)."""

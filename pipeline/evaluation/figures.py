@@ -8,9 +8,9 @@ x), metres. Matplotlib's object API only (no pyplot state), so figures render he
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from matplotlib.figure import Figure

@@ -17,9 +17,9 @@ from __future__ import annotations
 import csv
 import io
 import itertools
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
 
 from pipeline.config import Config
 from pipeline.evaluation import figures as viz

@@ -4,8 +4,8 @@ rollout (the baselines' third plan and every plan's progress reference) is compu
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Sequence
 
 import numpy as np
 
@@ -47,7 +47,7 @@ class CandidateScoring:
         if self._pool is not None:
             self._pool.close()
 
-    def __enter__(self) -> "CandidateScoring":
+    def __enter__(self) -> CandidateScoring:
         return self
 
     def __exit__(self, *exc) -> None:

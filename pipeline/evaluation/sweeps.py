@@ -4,7 +4,7 @@ best-of-N PDMS against N_g and the NMS radius."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import torch

@@ -8,8 +8,8 @@ them into floats on the device with `cameras_to_float`.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Sequence
 
 import numpy as np
 import shapely
@@ -97,7 +97,7 @@ class PlannerInputs:
     def batch_size(self) -> int:
         return self.cameras.shape[0]
 
-    def to(self, device: torch.device | str) -> "PlannerInputs":
+    def to(self, device: torch.device | str) -> PlannerInputs:
         fields = ("cameras", "instruction", "ego", "route", "route_valid")
         return replace(self, **{k: getattr(self, k).to(device) for k in fields if getattr(self, k) is not None})
 

@@ -35,7 +35,7 @@ class PromptCache:
     def valid(self, rows: torch.Tensor | None = None) -> torch.Tensor:
         return self.prompt_valid if rows is None else self.prompt_valid.index_select(0, rows)
 
-    def select(self, rows: torch.Tensor) -> "PromptCache":
+    def select(self, rows: torch.Tensor) -> PromptCache:
         """A cache with one row per entry of `rows`: expand once when the same fan-out serves many steps."""
         n = len(self.keys)
         layers = [self.layer(i, rows) for i in range(n)]

@@ -1,12 +1,13 @@
 """Auxiliary route head, for training only: the route centreline ahead regressed from the prompt embeddings.
 
 The camera-only prompt (cameras, instruction, ego state) has to carry the lane geometry that route tokens would
-hand the model directly (on NGSIM the route-token planner scores about 5 PDMS higher). This head asks the
+hand the model directly (on NGSIM the route-token planner scores higher, docs/findings.md). This head asks the
 embeddings for it: K learned queries attend over the embedded prompt tokens (no backbone layer in between, so the
 geometry has to be in the camera tokens themselves, next to the instruction's intent) and each regresses one
 route point, in metres in the ego frame, as an offset from the straight road ahead (point k at k * spacing
-metres on the x axis), so that the loss starts at the route's curvature rather than its length. The loss (pipeline.losses.route_aux_loss) is a Huber loss over the
-points that lie on the route. Plans never read the head: inference and the exported graphs are unchanged.
+metres on the x axis), so that the loss starts at the route's curvature rather than its length. The loss
+(pipeline.losses.route_aux_loss) is a Huber loss over the points that lie on the route. Plans never read the
+head: inference and the exported graphs are unchanged.
 """
 
 from __future__ import annotations

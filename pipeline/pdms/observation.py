@@ -77,7 +77,7 @@ class Objects:
 
     @staticmethod
     def from_tracks(tokens: list[str], types: np.ndarray, length: np.ndarray, width: np.ndarray,
-                    states: np.ndarray, valid: np.ndarray) -> "Objects":
+                    states: np.ndarray, valid: np.ndarray) -> Objects:
         """states (A, F, 5) x, y, heading, vx, vy; tracks never valid are dropped."""
         types = np.asarray(types, np.int64)
         valid = np.asarray(valid, bool)

@@ -8,9 +8,9 @@ images are dropped before items are sent: the score does not read them.
 from __future__ import annotations
 
 import multiprocessing
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -63,7 +63,7 @@ class ScoringPool:
     def close(self) -> None:
         self._pool.shutdown()
 
-    def __enter__(self) -> "ScoringPool":
+    def __enter__(self) -> ScoringPool:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -42,7 +42,7 @@ class Path:
         self.length = float(self.progress[-1])
 
     @staticmethod
-    def from_points(xy: np.ndarray) -> "Path":
+    def from_points(xy: np.ndarray) -> Path:
         """Route points -> path; headings by central differences, repeated points dropped."""
         xy = np.asarray(xy, np.float64)
         keep = np.concatenate([[True], np.hypot(*np.diff(xy, axis=0).T) > 1e-6])
@@ -52,7 +52,7 @@ class Path:
         d = np.gradient(xy, axis=0)
         return Path(xy, np.arctan2(d[:, 1], d[:, 0]))
 
-    def offset(self, lateral: float) -> "Path":
+    def offset(self, lateral: float) -> Path:
         """The parallel path `lateral` metres to the left (PDM's parallel_discrete_path)."""
         h = self.states[:, 2]
         xy = self.states[:, :2] + lateral * np.column_stack([np.cos(h + np.pi / 2), np.sin(h + np.pi / 2)])

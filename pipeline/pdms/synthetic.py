@@ -10,8 +10,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.scene import (
-    AGENT_FRAMES, AGENT_TYPES, COMMAND_STRAIGHT, FUTURE_STEPS, HISTORY_STEPS, PLAN_DT, Agents, Lane, MapData,
-    MapPolygon, Sample,
+    AGENT_FRAMES,
+    AGENT_TYPES,
+    COMMAND_STRAIGHT,
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    PLAN_DT,
+    Agents,
+    Lane,
+    MapData,
+    MapPolygon,
+    Sample,
 )
 
 

@@ -20,8 +20,8 @@ Scenes are averaged: every scene has G rows, so the mean over all B * G rows is 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 

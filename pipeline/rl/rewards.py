@@ -15,7 +15,8 @@ import logging
 import os
 import time
 from collections import deque
-from typing import Callable, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 import ray
@@ -157,7 +158,7 @@ class RewardPool:
             ray.shutdown()
             self._owns_ray = False
 
-    def __enter__(self) -> "RewardPool":
+    def __enter__(self) -> RewardPool:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -19,17 +19,17 @@ tokens that cannot change what it measures.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
 
 from pipeline.config import Config, DecodeConfig, Schedule
-from pipeline.errors import ConfigError
 from pipeline.decode.plan import Plans, plan
 from pipeline.decode.policy import policy_log_probs
 from pipeline.decode.steps import Rollout, replay_log_probs
+from pipeline.errors import ConfigError
 from pipeline.model.inputs import PlannerInputs, inputs_from_samples
 from pipeline.model.kv import PromptCache
 from pipeline.model.planner import Planner

@@ -31,16 +31,17 @@ evaluations to MLflow.
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import csv
+import dataclasses
 import io
 import itertools
 import math
 import os
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -49,17 +50,21 @@ from tqdm import tqdm
 from data_prep import shards
 from data_prep.stream import endless_samples
 from pipeline.config import Config, flat_params, to_dict
-from pipeline.evaluation.evaluate import evaluate
 from pipeline.devices import resolve_device
+from pipeline.evaluation.evaluate import evaluate
 from pipeline.io import atomic_write_bytes, atomic_write_json
+from pipeline.model.checkpoint import load_planner, read_checkpoint
 from pipeline.model.planner import Planner
 from pipeline.rl.objective import (
-    GOAL_PHASE, clipped_objective, credited_transitions, goal_conditioned_advantages, group_advantages,
+    GOAL_PHASE,
+    clipped_objective,
+    credited_transitions,
+    goal_conditioned_advantages,
+    group_advantages,
 )
 from pipeline.rl.rollout import Rollouts, rollout_decode_config, sample_rollouts, transition_log_probs
 from pipeline.scene import Sample
 from pipeline.training.checkpoint import resume_checkpoint
-from pipeline.model.checkpoint import load_planner, read_checkpoint
 
 RL_STATE = "rl_state"
 CHECKPOINT = "last.ckpt"

@@ -11,8 +11,8 @@ exact sequence of the uninterrupted one.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterator, Sequence
 
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
@@ -22,11 +22,11 @@ from data_prep.stream import endless_samples, training_stream
 from pipeline.config import Config
 from pipeline.errors import ConfigError
 from pipeline.losses import SupervisedTargets
-from pipeline.targets import TargetBuilder
 from pipeline.model.inputs import PlannerInputs, inputs_from_samples
 from pipeline.scene import Sample
-from pipeline.training.mirror import mirror_some, symmetric_rig
+from pipeline.targets import TargetBuilder
 from pipeline.tokens import TrajectoryTokenizer
+from pipeline.training.mirror import mirror_some, symmetric_rig
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,7 @@ class Batch:
     def size(self) -> int:
         return len(self.keys)
 
-    def to(self, device: torch.device | str) -> "Batch":
+    def to(self, device: torch.device | str) -> Batch:
         return Batch(self.inputs.to(device), self.targets.to(device), self.keys)
 
 

@@ -13,11 +13,10 @@ import lightning.pytorch as L
 import torch
 from torch.utils.data import DataLoader
 
-from pipeline.errors import DataError
 from data_prep.shards import MANIFEST, join_location
 from data_prep.stream import shard_urls
 from pipeline.config import Config
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, DataError
 from pipeline.training.batches import Batch, DropSkips, SplitBatches, TrainBatches, unbatched
 
 

@@ -10,9 +10,9 @@ of 2N uninterrupted steps.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import lightning.pytorch as L
 import torch
@@ -22,9 +22,9 @@ from data_prep.shards import read_manifest
 from pipeline.config import Config, flat_params, to_dict
 from pipeline.errors import ConfigError
 from pipeline.io import atomic_write_json
+from pipeline.model.checkpoint import checkpoint_config, read_checkpoint
 from pipeline.training.callbacks import LossCurve, RunRecord, StepCheckpoints
 from pipeline.training.checkpoint import RUN_INFO, resume_checkpoint
-from pipeline.model.checkpoint import checkpoint_config, read_checkpoint
 from pipeline.training.datamodule import SFTDataModule
 from pipeline.training.module import PlannerModule
 
@@ -33,8 +33,8 @@ LOSS_CURVE = "loss_curve.csv"
 LAST = "last.ckpt"
 # Settings that, when changed, make a resumed run a different run (data order, objective, optimisation).
 _SAME_RUN = ("data", "tokens", "model", "loss", "train.batch_size", "train.lr", "train.weight_decay",
-             "train.warmup_steps", "train.min_lr_ratio", "train.max_steps", "train.seed", "train.shuffle_buffer", "train.mirror_prob",
-             "train.num_workers", "train.gradient_clip_val", "train.precision")
+             "train.warmup_steps", "train.min_lr_ratio", "train.max_steps", "train.seed", "train.shuffle_buffer",
+             "train.mirror_prob", "train.num_workers", "train.gradient_clip_val", "train.precision")
 
 
 @dataclass(frozen=True)

@@ -12,13 +12,21 @@ from __future__ import annotations
 
 import random
 import re
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Sequence
 
 import numpy as np
 
 from pipeline.scene import (
-    COMMAND_LEFT, COMMAND_RIGHT, EGO_HISTORY_FIELDS, AGENT_STATE_FIELDS, Agents, Lane, MapData, MapPolygon, Sample,
+    AGENT_STATE_FIELDS,
+    COMMAND_LEFT,
+    COMMAND_RIGHT,
+    EGO_HISTORY_FIELDS,
+    Agents,
+    Lane,
+    MapData,
+    MapPolygon,
+    Sample,
 )
 
 _EGO_FLIP = [EGO_HISTORY_FIELDS.index(f) for f in ("y", "heading", "vy", "ay")]

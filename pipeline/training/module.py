@@ -19,11 +19,11 @@ import torch
 from torch import nn
 from torchmetrics.aggregation import MeanMetric
 
+from pipeline.config import config_from_dict
 from pipeline.losses import TOTAL, SupervisedObjective
 from pipeline.model.planner import build_planner
 from pipeline.tokens import ACTION_TOKENS
 from pipeline.training.batches import Batch
-from pipeline.config import config_from_dict
 from pipeline.training.schedule import warmup_cosine
 
 _ACCURACIES = {"dlm": "dlm_acc", "sap": "sap_acc"}  # a term -> the token accuracy of its block
