@@ -9,7 +9,7 @@ export SDL_VIDEODRIVER := dummy
 export SDL_AUDIODRIVER := dummy
 export MPLCONFIGDIR := $(CURDIR)/.cache/matplotlib
 
-.PHONY: env repro check test test-slow bench clean-env params
+.PHONY: env repro results check test test-slow bench clean-env params
 
 env: $(VENV)/.installed
 
@@ -21,6 +21,10 @@ $(VENV)/.installed: pyproject.toml
 
 repro: env
 	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc repro
+
+# The README's headline table, from the outputs of `make repro`.
+results: env
+	$(PY) -m stages.results
 
 # What CI runs (.ci/run): the linter, the layering and DVC-deps checks, then the tests.
 check: env

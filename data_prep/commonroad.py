@@ -13,12 +13,11 @@ every location.
 
 Tracks: NGSIM positions are noisy. Each recorded segment's positions are smoothed with a Savitzky-Golay
 filter (`smoothing_window` steps of 0.1 s, `smoothing_order`); velocity and acceleration are the same
-filter's derivatives over the wider `derivative_window` (at 9 steps p99 |a| is ~6 m/s^2 and 7 % of the 5.5 s
-ego windows exceed 8 m/s^2 somewhere; at 21 steps 3.2 m/s^2 and 0.3 %). Heading: rear_axle_heading, the
-heading of a car whose rear axle does not slip along the smoothed path, from the recorded orientation
-(smoothed over `derivative_window`) at the segment's first step. The recorded orientation itself swings by up
-to 0.23 rad while a car stands in a queue (boxes 7 cm apart then touch) and lags by up to 0.9 rad through slow
-turns, which bends the rear-axle path the builder derives from it. Static obstacles are boxes present over the
+filter's derivatives over the wider `derivative_window` (the narrow one leaves implausible accelerations in the
+ego windows: docs/data.md). Heading: rear_axle_heading, the heading of a car whose rear axle does not slip along
+the smoothed path, from the recorded orientation (smoothed over `derivative_window`) at the segment's first step.
+The recorded orientation itself swings while a car stands in a queue and lags through slow turns (docs/data.md),
+which would bend the rear-axle path the builder derives from it. Static obstacles are boxes present over the
 whole window.
 
 Ego candidates: every vehicle (car, truck, ...) recorded without a gap for at least `min_track_s`; one sample

@@ -11,9 +11,7 @@ same positions (within MATCH_M) at one constant step offset while it travels at 
 standing vehicle matches any offset and proves nothing, and NGSIM reuses vehicle ids across its recording
 periods, but not their paths. Overlapping files are chained into one window (connected components); each file
 gets its clock offset on the window's clock (file step k = window step offset + k, the earliest file at 0).
-On the NGSIM folder: 136 files, 86 distinct traffics, 79 windows (Lankershim 24, Peachtree 7, US-101 48):
-USA_Lanker-2_13 + 2_14 (2.0 s apart), 2_16 + 2_19 + 2_21 (7.5 s, 13.0 s), Peach-4_1 + 4_2 (2.0 s),
-US101-23 + 24 (8.7 s), US101-9_1 + 9_2, Lanker-1_11 + 1_12 (same start, different vehicles kept).
+docs/data.md lists the windows this finds in the NGSIM folder.
 """
 
 from __future__ import annotations

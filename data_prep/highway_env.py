@@ -17,10 +17,9 @@ The last `test_episodes_per_env` episodes of each environment form the test spli
 Ego geometry (EGO_PARAMS): highway-env moves a vehicle's box centre with the slip of a bicycle whose axles sit
 LENGTH / 2 before and behind it, so the one point of the box that never slips is the rear one: rear axle =
 centre - LENGTH / 2, wheel base = LENGTH, and the rear-axle path follows the heading, as the replaying nuPlan
-bicycle requires. Measured on the test episodes, this pair keeps the replayed footprint closest to the recorded
-one (mean corner error 1.6 m on roundabout-v0, 1.2 m on intersection-v0, against 2.0 / 1.6 m with the Pacifica's
-1.41 m axle offset scaled to the box); the wheel base hardly matters (5.0 or 3.0 m: within 0.1 m). The error is
-NAVSIM's tracker's: it starts from zero steering and drifts ~1.1 m outwards on a 24 m arc at 8 m/s.
+bicycle requires. Of the geometries tried on the test episodes, this pair keeps the replayed footprint closest to
+the recorded one, and the wheel base hardly matters (the figures: docs/data.md). What error remains is NAVSIM's
+tracker's: it starts from zero steering and drifts outwards on tight arcs.
 """
 
 from __future__ import annotations

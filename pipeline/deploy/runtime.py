@@ -23,7 +23,7 @@ def _session(path: Path, threads: int):
         raise FileNotFoundError(f"{path}: no exported graph (run stages.export first)")
     options = ort.SessionOptions()
     # Decoding alternates graph runs with torch work (goal NMS, token updates): idle onnxruntime threads that spin
-    # waiting for the next run take the cores that work needs (2 threads on 2 cores: 72 ms per frame, not 9).
+    # waiting for the next run take the cores that work needs (several times slower per frame: docs/deploy.md).
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if threads:
         options.intra_op_num_threads = threads

@@ -73,8 +73,8 @@ def _attach_coordinates(module: nn.Module, tokenizer: TrajectoryTokenizer, d_mod
 
 
 def _coordinate_table(module: nn.Module, dtype: torch.dtype) -> torch.Tensor:
-    """`module.coord(features)`, (V, d). Without gradients (decoding calls it at every step, ~0.3 ms each on one
-    CPU thread for `tiny`) it is kept until the projection's weight changes: moved, cast or updated in place."""
+    """`module.coord(features)`, (V, d). Without gradients (decoding calls it at every step) it is kept until the
+    projection's weight changes: moved, cast or updated in place."""
     weight = module.coord.weight
     if torch.is_grad_enabled() and weight.requires_grad:
         return module.coord(module.features.to(dtype))
