@@ -4,7 +4,7 @@ human log, constant velocity and PDM-Closed; the qualitative figures and the inf
     python -m stages.evaluate [key=value ...]      e.g. eval.checkpoint=outputs/sft/last.ckpt data.out=data/ngsim
                                                    eval.stride=3 eval.sweep=none
 
-Writes metrics.json, table.md, figures/ and sweeps/ under eval.out (see pipeline.decode.report) and logs the
+Writes metrics.json, table.md, figures/ and sweeps/ under eval.out (see pipeline.evaluation.report) and logs the
 same numbers, the table and the figures to MLflow.
 """
 

@@ -1,4 +1,4 @@
-"""Cluster-bootstrap intervals (pipeline.bootstrap)."""
+"""Cluster-bootstrap intervals (pipeline.evaluation.bootstrap)."""
 
 import numpy as np
 import pytest

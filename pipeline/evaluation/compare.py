@@ -1,5 +1,5 @@
 """Two evaluations of the same test scenes, paired scene by scene: run B minus run A for each planner row, with a
-cluster-bootstrap interval over egos (pipeline.bootstrap).
+cluster-bootstrap interval over egos (pipeline.evaluation.bootstrap).
 
     a, b = read_scenes("outputs/evaluate_sft"), read_scenes("outputs/evaluate_rl")   # their scenes.csv
     result = compare(a, b, resamples=2000)      # method -> Interval of B - A, x1 (fractions as scored)
@@ -21,7 +21,7 @@ from pipeline.config import FRAME_KINDS
 from pipeline.evaluation.baselines import BASELINES, METRICS
 from pipeline.evaluation.bootstrap import ClusterBootstrap, Interval
 
-SCENES = "scenes.csv"  # the per-scene file the evaluate stage writes into eval.out (pipeline.decode.report)
+SCENES = "scenes.csv"  # the per-scene file the evaluate stage writes into eval.out (pipeline.evaluation.report)
 
 
 @dataclass(frozen=True)

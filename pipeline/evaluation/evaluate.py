@@ -109,9 +109,9 @@ class Evaluation:
         return self.methods[len(BASELINES):]
 
     def summary(self, resamples: int = 0, seed: int = 0) -> dict:
-        """Means x100 per method and the sample count (pipeline.baselines.summarise), plus decoding counts.
+        """Means x100 per method and the sample count (pipeline.evaluation.baselines.summarise), plus decoding counts.
         With resamples > 0, also "<planner row>_vs_<baseline>": the mean per-scene PDMS difference x100 and its
-        95% interval from a bootstrap over `groups` (pipeline.bootstrap)."""
+        95% interval from a bootstrap over `groups` (pipeline.evaluation.bootstrap)."""
         out = summarise(self.rows, self.methods)
         out["goals_valid_mean"] = float(np.mean(self.goals_valid))
         out["autoedit_changed_scenes"] = float(np.mean(np.asarray(self.edited_tokens) > 0))

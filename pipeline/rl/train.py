@@ -23,7 +23,7 @@ the last, the first rl.eval_samples test scenes are planned greedily and scored 
 
     python -m stages.rl [key=value ...]       (or stages.rl.main(argv), which cluster/rl_entry.py calls)
 
-Writes rl.out/last.ckpt (a planner checkpoint that pipeline.training.checkpoint.load_planner and
+Writes rl.out/last.ckpt (a planner checkpoint that pipeline.model.checkpoint.load_planner and
 stages.evaluate read), rl.out/metrics.json and rl.out/steps.csv; logs params, per-step metrics and both test
 evaluations to MLflow.
 """
