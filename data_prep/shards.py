@@ -52,8 +52,10 @@ MANIFEST = "manifest.json"
 DIGEST_MEMBER = "sha256"
 _PNG_LEVEL = 6  # zlib level; rendered views are flat-coloured and compress several-fold at any level
 # Fixed, so that the same samples give byte-identical shards (and the same content hash). An int: tarfile adds a
-# 1 KiB PAX header to every member whose mtime is a float.
+# 1 KiB PAX header to every member whose mtime is a float. Owner and mode are webdataset's defaults, written out so
+# that no other version's defaults change them (uid and gid are tarfile's 0).
 _TAR_MTIME = 0
+_TAR_OWNER, _TAR_MODE = "bigdata", 0o444
 
 # member -> (dtype, shape); None in a shape is a size that varies (A = agents, P = points)
 _ARRAYS: dict[str, tuple[np.dtype, tuple]] = {
@@ -326,7 +328,8 @@ class _SplitWriter:
             name = shard_name(self.split, len(self.shards))
             self._tmp = self.directory / f".{name}.{os.getpid()}.tmp"
             self._file = open(self._tmp, "wb")
-            self._tar = wds.TarWriter(self._file, encoder=False, mtime=_TAR_MTIME)
+            self._tar = wds.TarWriter(self._file, encoder=False, mtime=_TAR_MTIME, user=_TAR_OWNER, group=_TAR_OWNER,
+                                      mode=_TAR_MODE)
         self._tar.write({"__key__": f"{self.samples:08d}", **members})
         self.samples += 1
         self._in_shard += 1

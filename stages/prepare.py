@@ -1,10 +1,13 @@
 """Stage `prepare`: scenes of `data.source` -> webdataset shards and manifest.json in `data.out`.
 
-    python -m stages.prepare [--force] [key=value ...]
+    python -m stages.prepare [--force] [recipe.yaml ...] [key=value ...]
 
 The source's work units run in a process pool (`data.processes`); their samples are written in unit order,
-so the same config gives byte-identical shards. A finished output made with the same `data` config is left
-as it is unless --force is given.
+so the same config gives byte-identical shards, on any x86-64 machine with the same packages and glibc: run as a
+command, the stage first re-runs itself with numpy's, OpenBLAS's and libm's CPU-specific code paths turned off
+(data_prep.numerics), since highway-env's simulation rounds differently on each. The manifest records the `data`
+config less `out` and `processes`, which change no shard. A finished output made with the same `data` config is
+left as it is unless --force is given.
 """
 
 from __future__ import annotations
@@ -13,6 +16,12 @@ import contextlib
 import os
 import sys
 import time
+
+if __name__ == "__main__":  # before numpy is loaded: its settings are read at import (ruff: E402 below)
+    from data_prep.numerics import exec_pinned
+
+    exec_pinned()
+
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -25,6 +34,10 @@ from data_prep.skips import SkipReport
 from pipeline.config import Config, to_dict
 from pipeline.errors import ConfigError, DataError
 from stages.common import exit_on, parse_args
+
+# `data` settings that only say where to write and how many processes to use: not in the manifest, so that they
+# change no byte of the output (nor make a rerun with another process count redo the work).
+_NOT_CONTENT = ("out", "processes")
 
 
 @dataclass
@@ -81,7 +94,7 @@ def _merge(total: SkipReport, part: SkipReport) -> None:
 
 def prepare(cfg: Config, force: bool = False) -> dict:
     """Write the shards and manifest for `cfg.data` (unless they are current); returns the manifest."""
-    config = {"data": to_dict(cfg)["data"]}
+    config = {"data": {k: v for k, v in to_dict(cfg)["data"].items() if k not in _NOT_CONTENT}}
     out = cfg.data.out
     if not force and shards.is_current(out, config):
         print(f"{out}: up to date (same data config and content hash); --force rewrites it", file=sys.stderr)

@@ -104,7 +104,8 @@ def test_prepare_writes_what_the_source_made(tmp_path, units):
     assert manifest["splits"]["train"] == {"samples": 11, "shards": 3, "sources": {"synthetic": 11}}
     assert manifest["splits"]["test"] == {"samples": 2, "shards": 1, "sources": {"synthetic": 2}}
     assert manifest["sources"] == {"synthetic": {"train": 11, "test": 2}}
-    assert manifest["config"] == {"data": to_dict(cfg)["data"]}
+    data = to_dict(cfg)["data"]
+    assert manifest["config"] == {"data": {k: v for k, v in data.items() if k not in ("out", "processes")}}
     assert manifest["skipped"] == {"counts": {}, "examples": {}}
     assert shard_files(tmp_path / "out") == ["test-000000.tar", "train-000000.tar", "train-000001.tar",
                                              "train-000002.tar"]
@@ -121,6 +122,8 @@ def test_parallel_prepare_writes_the_same_bytes_as_serial(tmp_path, units):
     parallel = prepare(config(tmp_path / "parallel", "data.processes=2"))
     assert parallel["content_hash"] == serial["content_hash"]
     assert parallel["shards"] == serial["shards"]
+    for name in shard_files(tmp_path / "serial") + ["manifest.json"]:  # the manifest too: no path, no process count
+        assert (tmp_path / "parallel" / name).read_bytes() == (tmp_path / "serial" / name).read_bytes(), name
 
 
 @pytest.mark.parametrize("processes", [1, 2])
