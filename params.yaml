@@ -112,6 +112,7 @@ train:
   seed: 0
   out: outputs/sft
   resume: ''
+  overwrite: false
 pdms:
   processes: 1
   scene_cache_size: 64
@@ -181,6 +182,7 @@ rl:
   ray_address: ''
   checkpoint: outputs/sft/last.ckpt
   out: outputs/rl
+  overwrite: false
 export:
   checkpoint: outputs/sft/last.ckpt
   out: outputs/export

@@ -85,7 +85,7 @@ def main() -> None:
     cfg = load_config(args.overrides)
     if not Path(cfg.rl.checkpoint).is_file():
         raise SystemExit(f"rl.checkpoint={cfg.rl.checkpoint}: no SFT checkpoint (run `dvc repro sft` first)")
-    device = resolve_device(cfg.rl.device)
+    device = resolve_device(cfg.rl.device, "rl.device")
     torch.set_num_threads(trainer_threads(cfg))
     group = cfg.rl.n_goals * cfg.rl.drafts_per_goal
     rollouts_per_step = cfg.rl.scenes_per_step * group

@@ -272,6 +272,7 @@ class TrainConfig:
     seed: int = 0  # data order and every random draw are functions of (seed, step, rank): resumes are exact
     out: str = "outputs/sft"
     resume: str = ""  # checkpoint path, or "last" to continue out/last.ckpt
+    overwrite: bool = False  # a fresh run into an out folder holding a run's checkpoints replaces them; else refused
 
     def __post_init__(self) -> None:
         for key in ("max_steps", "batch_size", "lr", "log_every", "num_nodes"):
@@ -409,6 +410,7 @@ class RLConfig:
     ray_address: str = ""  # RAY_ADDRESS wins; empty: a `ray start` cluster on this machine, else a local ray.init()
     checkpoint: str = "outputs/sft/last.ckpt"
     out: str = "outputs/rl"
+    overwrite: bool = False  # a fresh run into an rl.out holding a run's checkpoint replaces it; else refused
 
     def __post_init__(self) -> None:
         _choice(self, "baseline", Baseline, "rl.baseline")

@@ -16,7 +16,7 @@ from pipeline.config import Config
 from pipeline.evaluation.baselines import BASELINE_LABELS, evaluate_baselines, markdown_table
 from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.tracking import start_run
-from stages.common import parse_args
+from stages.common import exit_on, parse_args
 
 
 def run(cfg: Config) -> dict:
@@ -43,5 +43,11 @@ def run(cfg: Config) -> dict:
     return summary
 
 
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse_args(argv)
+    with exit_on():
+        run(cfg)
+
+
 if __name__ == "__main__":
-    run(parse_args())
+    main()

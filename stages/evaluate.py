@@ -19,7 +19,7 @@ from data_prep import shards
 from pipeline.config import Config, flat_params
 from pipeline.devices import resolve_device
 from pipeline.evaluation.report import Report, first_samples, run_report
-from stages.common import exit_on, parse_args
+from stages.common import exit_on, parse_args, refuse_settings_the_checkpoint_decides
 
 
 def _log_run(cfg: Config, report: Report, seconds: float) -> None:
@@ -41,18 +41,18 @@ def _log_run(cfg: Config, report: Report, seconds: float) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
-    with exit_on((ValueError, RuntimeError), 2):
-        samples = first_samples(lambda: shards.read_samples(cfg.data.out, "test"), cfg.eval.stride)
-        device = resolve_device(cfg.eval.device)
     from pipeline.model.checkpoint import load_planner
 
-    planner, _ = load_planner(cfg.eval.checkpoint, map_location=device)
-    planner = planner.to(device).eval()
-    available = -(-shards.read_manifest(cfg.data.out)["splits"]["test"]["samples"] // cfg.eval.stride)
-    total = min(available, cfg.eval.max_samples or available)
-    start = time.perf_counter()
-    with tqdm(total=total, desc="evaluate", unit="scene", file=sys.stderr) as bar:
-        report = run_report(planner, samples, cfg, bar.update)
+    with exit_on():
+        device = resolve_device(cfg.eval.device, "eval.device")
+        samples = first_samples(lambda: shards.read_samples(cfg.data.out, "test"), cfg.eval.stride)
+        available = -(-shards.read_manifest(cfg.data.out)["splits"]["test"]["samples"] // cfg.eval.stride)
+        planner, trained = load_planner(cfg.eval.checkpoint, map_location=device)
+        refuse_settings_the_checkpoint_decides(cfg, trained, cfg.eval.checkpoint, argv)
+        total = min(available, cfg.eval.max_samples or available)
+        start = time.perf_counter()
+        with tqdm(total=total, desc="evaluate", unit="scene", file=sys.stderr) as bar:
+            report = run_report(planner, samples, cfg, bar.update)
     seconds = time.perf_counter() - start
     print(report.table, end="")
     print(f"{report.summary['samples']} test samples in {seconds:.0f} s -> {cfg.eval.out}", file=sys.stderr)

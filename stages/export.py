@@ -18,7 +18,8 @@ from pathlib import Path
 
 from data_prep import shards
 from pipeline.config import Config
-from stages.common import exit_on, parse_args
+from pipeline.errors import DataError
+from stages.common import exit_on, parse_args, refuse_settings_the_checkpoint_decides
 
 PARITY_FILE = "parity.json"
 
@@ -36,21 +37,21 @@ def _log_run(cfg: Config, report: dict, files: list[Path]) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
-    with exit_on((ValueError, FileNotFoundError), 2):
-        samples = list(itertools.islice(shards.read_samples(cfg.data.out, "test"), cfg.export.check_scenes))
-        if not samples:
-            raise ValueError(f"{cfg.data.out}: the test split has no samples to check the export on")
     from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
     from pipeline.io import atomic_write_json
     from pipeline.model.checkpoint import load_planner
     from pipeline.model.inputs import inputs_from_samples
 
-    with exit_on((ValueError, FileNotFoundError), 2):
-        planner, _ = load_planner(cfg.export.checkpoint, map_location="cpu")
+    with exit_on():
+        samples = list(itertools.islice(shards.read_samples(cfg.data.out, "test"), cfg.export.check_scenes))
+        if not samples:
+            raise DataError(cfg.data.out, "splits.test", "test samples to check the export on, found none")
+        planner, trained = load_planner(cfg.export.checkpoint, map_location="cpu")
+        refuse_settings_the_checkpoint_decides(cfg, trained, cfg.export.checkpoint, argv)
+        inputs = inputs_from_samples(samples, planner.spec)
     start = time.perf_counter()
     files = export_onnx(planner, cfg.export.out)
     runtime = OnnxPlanner.load(cfg.export.out, planner.spec, planner.tokenizer)
-    inputs = inputs_from_samples(samples, planner.spec)
     report = parity_report(planner, runtime, inputs, dataclasses.replace(cfg.decode, n_goals=cfg.export.n_goals))
     report.update(checkpoint=cfg.export.checkpoint, seconds=time.perf_counter() - start,
                   bytes={p.name: p.stat().st_size for p in (files.prompt, files.actions)})

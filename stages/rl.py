@@ -16,21 +16,22 @@ import time
 import torch
 
 from pipeline.devices import resolve_device
-from pipeline.errors import DataError
+from pipeline.model.checkpoint import trained_config
 from pipeline.rl.rollout import rollout_decode_config
 from pipeline.rl.train import train, trainer_threads
-from stages.common import exit_on, parse_args
+from stages.common import exit_on, parse_args, refuse_settings_the_checkpoint_decides
 
 
 def main(argv: list[str] | None = None) -> None:
     """`key=value` overrides as in every stage (stages.common.parse_args), then `train`."""
     cfg = parse_args(argv)
-    with exit_on((ValueError, RuntimeError), 2):
-        resolve_device(cfg.rl.device)
-        rollout_decode_config(cfg)
-    torch.set_num_threads(trainer_threads(cfg))
     start = time.perf_counter()
-    with exit_on((DataError, FileNotFoundError), 1):
+    with exit_on():
+        resolve_device(cfg.rl.device, "rl.device")
+        rollout_decode_config(cfg)
+        if not cfg.rl.resume:
+            refuse_settings_the_checkpoint_decides(cfg, trained_config(cfg.rl.checkpoint), cfg.rl.checkpoint, argv)
+        torch.set_num_threads(trainer_threads(cfg))
         summary = train(cfg, progress=True)
     before, after = summary["test_before"], summary["test_after"]
     for method in ("draft", "autoedit"):

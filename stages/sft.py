@@ -10,14 +10,13 @@ data's content hash to MLflow.
 
 from __future__ import annotations
 
-from pipeline.errors import ConfigError, DataError
 from pipeline.training.fit import train_sft
 from stages.common import exit_on, parse_args
 
 
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
-    with exit_on((DataError, ConfigError), 1):
+    with exit_on():
         result = train_sft(cfg)
     test = result.metrics["test"]
     shown = ", ".join(f"{k} {test[k]:.4g}" for k in ("total", "token_acc", "ade_m", "fde_m") if k in test)

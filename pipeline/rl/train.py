@@ -64,7 +64,7 @@ from pipeline.rl.objective import (
 )
 from pipeline.rl.rollout import Rollouts, rollout_decode_config, sample_rollouts, transition_log_probs
 from pipeline.scene import Sample
-from pipeline.training.checkpoint import resume_checkpoint
+from pipeline.training.checkpoint import resume_checkpoint, start_fresh
 
 RL_STATE = "rl_state"
 CHECKPOINT = "last.ckpt"
@@ -271,8 +271,10 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
 
     rl, out = cfg.rl, Path(cfg.rl.out)
     rollout_decode_config(cfg)  # the rollout policy's settings, checked before any work
-    device = resolve_device(rl.device)
+    device = resolve_device(rl.device, "rl.device")
     resume = resume_path(cfg)
+    if resume is None:
+        start_fresh(out, [out / CHECKPOINT], "rl", rl.overwrite)
     state = read_checkpoint(resume, "cpu")[RL_STATE] if resume else {}
     if resume:
         check_resumable(state["settings"], cfg, resume)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pipeline.errors import ConfigError
 from pipeline.model.checkpoint import read_checkpoint
 
 RUN_INFO = "sft_run"
@@ -20,6 +21,19 @@ def resume_checkpoint(resume: str, out: str | Path, last: str, setting: str,
     if not path.is_file():
         raise missing(f"{setting}={resume!r}: no checkpoint at {path}")
     return path
+
+
+def start_fresh(out: str | Path, previous: list[Path], section: str, overwrite: bool) -> None:
+    """A fresh run (no `<section>.resume`) into `out`, which may hold the checkpoints `previous` of an earlier
+    run: refused, naming the folder and the settings that continue or replace it, unless `overwrite`, when they
+    are removed (every rank of a distributed run may call this)."""
+    found = [p for p in previous if p.exists()]
+    if found and not overwrite:
+        more = f" and {len(found) - 1} more" if len(found) > 1 else ""
+        raise ConfigError(f"{section}.out={out}: holds a previous run's checkpoints ({found[0].name}{more}); "
+                          f"{section}.resume=last continues that run, {section}.overwrite=true replaces it")
+    for path in found:
+        path.unlink(missing_ok=True)
 
 
 def run_info(path: str | Path) -> dict:

@@ -24,7 +24,7 @@ from pipeline.errors import ConfigError
 from pipeline.io import atomic_write_json
 from pipeline.model.checkpoint import checkpoint_config, read_checkpoint
 from pipeline.training.callbacks import LossCurve, RunRecord, StepCheckpoints
-from pipeline.training.checkpoint import RUN_INFO, resume_checkpoint
+from pipeline.training.checkpoint import RUN_INFO, resume_checkpoint, start_fresh
 from pipeline.training.datamodule import SFTDataModule
 from pipeline.training.module import PlannerModule
 
@@ -66,12 +66,6 @@ def _check_resume(cfg: Config, path: Path, content_hash: str) -> dict:
     return info
 
 
-def _clear_previous(out: Path) -> None:
-    """A fresh run replaces the step checkpoints of an earlier run in the same folder."""
-    for old in (out / "checkpoints").glob("step-*.ckpt"):
-        old.unlink(missing_ok=True)  # under DDP every rank runs this
-
-
 def make_trainer(cfg: Config, callbacks: Sequence[L.Callback], logger) -> L.Trainer:
     t = cfg.train
     periodic = t.val_every > 0
@@ -99,7 +93,8 @@ def train_sft(cfg: Config, *, tracking: bool = True, callbacks: Sequence[L.Callb
     resume = resume_path(cfg)
     info = _check_resume(cfg, resume, data["content_hash"]) if resume else {}
     if resume is None:
-        _clear_previous(out)
+        start_fresh(out, [out / LAST, *sorted((out / "checkpoints").glob("step-*.ckpt"))], "train",
+                    cfg.train.overwrite)
     if cfg.train.torch_threads:
         torch.set_num_threads(cfg.train.torch_threads)
     if torch.cuda.is_available():
