@@ -148,3 +148,62 @@ def test_the_unwrapping_keeps_the_original_line_and_leaves_other_errors_alone():
     assert common.user_message(DataError("s1", "a", "b")) == "s1: field 'a': expected b"
     assert common.user_message(RuntimeError("Caught ZeroDivisionError in DataLoader worker process 0.\n...")) is None
     assert common.user_message(ValueError("a bug")) is None  # not a user error: its traceback is shown
+
+
+# --- what held: same seed, same weights; a hard kill loses nothing a resume cannot redo -------------------------
+
+
+def _sft_args(data, out, *extra):
+    from tests.factories import settings
+
+    return [*settings(), f"data.out={data}", f"train.out={out}", "train.batch_size=4", "train.shuffle_buffer=8",
+            "train.num_workers=0", "train.accelerator=cpu", "train.devices=1", "train.warmup_steps=2", *extra]
+
+
+def _weights(path):
+    from pipeline.model.checkpoint import read_checkpoint
+
+    return read_checkpoint(path)["state_dict"]
+
+
+def test_two_fresh_runs_with_the_same_seed_give_identical_weights(tmp_path):
+    from pipeline.config import load_config
+    from pipeline.training.fit import train_sft
+
+    data = write_shards(tmp_path / "shards", training_samples())
+    for name in ("a", "b"):
+        train_sft(load_config(_sft_args(data, tmp_path / name, "train.max_steps=4"), path=None), tracking=False)
+    a, b = _weights(tmp_path / "a" / "last.ckpt"), _weights(tmp_path / "b" / "last.ckpt")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.slow
+def test_an_sft_run_killed_with_sigkill_resumes_to_the_weights_of_the_uninterrupted_run(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from pipeline.config import load_config
+    from pipeline.training.fit import train_sft
+    from tests.conftest import REPO
+
+    data = write_shards(tmp_path / "shards", training_samples())
+    steps = ["train.max_steps=60", "train.checkpoint_every=2",
+             f"tracking.tracking_uri=sqlite:///{tmp_path / 'mlruns.db'}"]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "stages.sft", *_sft_args(data, killed, *steps)], cwd=REPO,
+                            env={**os.environ, "SDL_VIDEODRIVER": "dummy"}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while not (killed / "checkpoints" / "step-000010.ckpt").exists() and proc.poll() is None:
+        assert time.monotonic() < deadline, "the run wrote no checkpoint in time"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    train_sft(load_config(_sft_args(data, killed, *steps, "train.resume=last"), path=None), tracking=False)
+    train_sft(load_config(_sft_args(data, tmp_path / "straight", *steps), path=None), tracking=False)
+    want, got = _weights(tmp_path / "straight" / "last.ckpt"), _weights(killed / "last.ckpt")
+    assert all(torch.equal(want[k], got[k]) for k in want)
