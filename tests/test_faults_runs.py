@@ -143,7 +143,8 @@ def test_bad_data_met_in_a_dataloader_worker_is_unwrapped_to_its_one_line(tmp_pa
 
 def test_the_unwrapping_keeps_the_original_line_and_leaves_other_errors_alone():
     wrapped = RuntimeError("Caught DataError in DataLoader worker process 0.\nOriginal Traceback (most recent call "
-                           "last):\n  File \"x.py\", line 1, in f\npipeline.errors.DataError: s1: field 'a': expected b\n")
+                           "last):\n  File \"x.py\", line 1, in f\n"
+                           "pipeline.errors.DataError: s1: field 'a': expected b\n")
     assert common.user_message(wrapped) == "s1: field 'a': expected b"
     assert common.user_message(DataError("s1", "a", "b")) == "s1: field 'a': expected b"
     assert common.user_message(RuntimeError("Caught ZeroDivisionError in DataLoader worker process 0.\n...")) is None
