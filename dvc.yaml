@@ -9,9 +9,34 @@ plots:
 # Each stage's deps cover every file its command imports (tests/test_layers.py walks the imports and holds it),
 # so `dvc repro` never reuses a result of other code.
 stages:
+  # The fingerprint of data.root's files (stages/inputs.py): it runs on every repro, and prepare, which depends on
+  # its output, reruns only when the input files change (data.root is '' for highway-env, so it cannot be a dep).
+  inputs:
+    cmd: python -m stages.inputs
+    always_changed: true
+    deps:
+      - data_prep/__init__.py
+      - data_prep/inputs.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/model/__init__.py
+      - pipeline/model/spec.py
+      - stages/__init__.py
+      - stages/common.py
+      - stages/inputs.py
+    params:
+      - data.root
+      - data.navsim_maps_root
+    outs:
+      - data/inputs.json:
+          cache: false
   prepare:
     cmd: python -m stages.prepare
     deps:
+      - data/inputs.json
       - data_prep
       - pipeline/__init__.py
       - pipeline/config.py

@@ -22,7 +22,11 @@ concatenated point array per kind; the json gives each polygon's and lane's poin
 A prepared folder holds `train-NNNNNN.tar`, `test-NNNNNN.tar` and `manifest.json`. Shards are written under
 hidden temporary names and renamed when complete; the manifest, written last, lists every shard with its size,
 sample count and digest, so a folder without one is an unfinished prepare and a shard that does not match it is
-truncated or corrupt (DataError naming the shard).
+truncated, corrupt or another shard (DataError naming the shard and the field). Every reader (`read_samples`, the
+streams of data_prep.stream) goes through `iter_records`, which checks a shard's size, sha256 and sample count and
+each sample's split against the manifest; a manifest's shard names are plain file names, never paths or URLs
+(webdataset's gopen would run a `pipe:` name as a command). `staged_folder` writes a prepared folder beside the old
+one and swaps it in whole, so a failed prepare leaves the old one as it was.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ import hashlib
 import io
 import json
 import os
+import re
+import shutil
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -42,7 +48,7 @@ import numpy as np
 import webdataset as wds
 from PIL import Image
 
-from pipeline.errors import DataError
+from pipeline.errors import ConfigError, DataError
 from pipeline.io import atomic_write_json
 from pipeline.scene import AGENT_FRAMES, FUTURE_STEPS, HISTORY_STEPS, Agents, Lane, MapData, MapPolygon, Sample
 
@@ -126,7 +132,8 @@ def _digest(members: dict[str, bytes]) -> str:
 
 def encode_sample(sample: Sample) -> EncodedSample:
     """Sample -> tar members. A sample that breaks the Sample schema (dtype, shape, split, JSON-able meta) is
-    a bug in its source: ValueError naming the sample and the field."""
+    a bug in its source: ValueError naming the sample and the field. A value that is not a finite float32 is bad
+    input: DataError naming the sample (and its file) and the field."""
     m = sample.map
     problems = _schema_problems(sample)
     arrays = {
@@ -145,6 +152,9 @@ def encode_sample(sample: Sample) -> EncodedSample:
         problems.append(f"agents: {len(sample.agents.tokens)} tokens but arrays of other lengths")
     if problems:
         raise ValueError(f"sample {_sample_id(sample)}: " + "; ".join(problems))
+    if (field_ := _non_finite_field(sample)) is not None:
+        raise DataError(_sample_where(sample), field_, "finite values within float32's range (|x| <= 3.4e38; a "
+                        "larger input value overflows to infinity when stored as float32)", reason="non_finite_value")
     cams = sample.cameras
     doc = {
         "format": FORMAT_VERSION,
@@ -192,6 +202,25 @@ def _schema_problems(sample: Sample) -> list[str]:
 def _sample_id(sample: Sample) -> str:
     m = sample.meta
     return f"{m.get('source')}|{m.get('log')}|{m.get('ego_id')}|{m.get('t0')}"
+
+
+def _sample_where(sample: Sample) -> str:
+    """The sample, and the input file it was built from where its source records one (meta["file"])."""
+    file = sample.meta.get("file")
+    return f"sample {_sample_id(sample)}" + (f" (file {file})" if file else "")
+
+
+def _non_finite_field(sample: Sample) -> str | None:
+    """The first field holding a value that is not a finite float32 (agents' invalid frames aside, which may hold
+    anything), or None. Sources refuse non-finite input, so such a value is one beyond float32's range that became
+    infinite where the source cast it (1e39 m is finite in float64): bad input, never a silent drop."""
+    a, m = sample.agents, sample.map
+    fields = [("ego_history", sample.ego_history), ("expert", sample.expert), ("map.route", m.route)]
+    fields += [(f"agents[{t}].size", size) for t, size in zip(a.tokens, a.size)]
+    fields += [(f"agents[{t}].states", states[valid]) for t, states, valid in zip(a.tokens, a.states, a.valid)]
+    fields += [(f"map.polygons[{p.id}].exterior", p.exterior) for p in m.polygons]
+    fields += [(f"map.lanes[{lane.id}].centerline", lane.centerline) for lane in m.lanes]
+    return next((name for name, values in fields if not np.isfinite(values).all()), None)
 
 
 def _is_points(a: Any) -> bool:
@@ -301,9 +330,12 @@ def shard_name(split: str, index: int) -> str:
     return f"{split}-{index:06d}.tar"
 
 
+_SHARD_NAME = re.compile(r"(train|test)-[0-9]{6,}\.tar")
+
+
 def _is_shard_name(name: str) -> bool:
-    split, _, rest = name.partition("-")
-    return split in SPLITS and rest.endswith(".tar") and rest[:-4].isdigit()
+    """A plain shard file name, `train-NNNNNN.tar` or `test-NNNNNN.tar`: no path, no scheme, ASCII digits."""
+    return _SHARD_NAME.fullmatch(name) is not None
 
 
 def _is_temp_name(name: str) -> bool:
@@ -364,7 +396,8 @@ class _SplitWriter:
 class DatasetWriter:
     """Writes a prepared folder. Opening it removes a previous run's manifest first (the folder then no longer
     claims to be complete), then its shards and leftover temporary files; `finish` writes the manifest last.
-    Used as a context manager, an exception aborts: the shard being written is deleted, no manifest is written."""
+    Used as a context manager, an exception aborts: the shard being written is deleted, no manifest is written.
+    `prepare` opens it on a fresh `staged_folder`, so that the previous dataset stays whole until the new one is."""
 
     def __init__(self, directory: str | Path, samples_per_shard: int):
         if samples_per_shard < 1:
@@ -451,20 +484,101 @@ def is_current(directory: str | Path, config: dict) -> bool:
     return _hash_files(directory, names)[0] == manifest.get("content_hash")
 
 
+# ---------------------------------------------------------------------------------------------------- staging
+
+
+def _staging_names(out: Path) -> tuple[str, str]:
+    """The hidden siblings of `out` that a prepare writes into and moves the old folder to (pid appended)."""
+    return f".{out.name}.staging-", f".{out.name}.old-"
+
+
+def remove_leftovers(out: str | Path) -> None:
+    """Delete what killed runs of `staged_folder` left beside `out`: staging folders, and old folders moved
+    aside, except that one goes back to `out` if the run was killed between its two renames (`out` is missing)."""
+    out = Path(out).resolve()
+    if not out.parent.is_dir():
+        return
+    staging_prefix, old_prefix = _staging_names(out)
+    for leftover in sorted(out.parent.iterdir()):
+        if leftover.name.startswith(old_prefix) and not out.exists():
+            os.rename(leftover, out)
+        elif leftover.name.startswith((staging_prefix, old_prefix)):
+            shutil.rmtree(leftover)
+
+
+@contextlib.contextmanager
+def staged_folder(out: str | Path) -> Iterator[Path]:
+    """A fresh folder beside `out` (`<parent>/.<name>.staging-<pid>`) to write a prepared folder into, which
+    replaces `out` whole when the block ends without an exception: `out` is renamed aside, the staging folder
+    renamed into its place and the old one deleted. An exception deletes the staging folder and leaves `out` as it
+    was; so does a killed run, whose leftovers the next run deletes (`remove_leftovers`). Two prepares into one
+    folder at once are not supported: the later one deletes the earlier one's staging folder, which then fails.
+
+    Since `out` is replaced whole, it must hold only what a prepare writes (shards, temporary shards, manifest):
+    ConfigError naming data.out otherwise, so that `data.out=.` or a folder of other files is never deleted."""
+    out = Path(out).resolve()
+    _refuse_foreign_files(out)
+    staging_prefix, old_prefix = _staging_names(out)
+    staging = out.parent / f"{staging_prefix}{os.getpid()}"
+    staging.mkdir(parents=True)
+    try:
+        yield staging
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    if out.exists():
+        old = out.parent / f"{old_prefix}{os.getpid()}"
+        os.rename(out, old)
+        os.rename(staging, out)
+        shutil.rmtree(old)
+    else:
+        os.rename(staging, out)
+
+
+def _refuse_foreign_files(out: Path) -> None:
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise ConfigError(f"data.out: expected a folder for the shards, got the file '{out}'")
+    foreign = sorted(p.name for p in out.iterdir() if not (p.name == MANIFEST or _is_shard_name(p.name)
+                                                            or _is_temp_name(p.name)))
+    if foreign:
+        listed = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise ConfigError(f"data.out: expected an empty folder or one that prepare wrote (prepare replaces it "
+                          f"whole), got '{out}' holding {listed}")
+
+
 # ---------------------------------------------------------------------------------------------------- reading
 
 
 def join_location(location: str, name: str) -> str:
     """A member of a prepared folder given as a local directory or a URL prefix (http://, gs://, ...)."""
-    return f"{location.rstrip('/')}/{name}" if "://" in location else str(Path(location) / name)
+    return f"{location.rstrip('/')}/{name}" if _is_url(location) else str(Path(location) / name)
+
+
+def _is_url(location: str) -> bool:
+    return "://" in location
+
+
+@dataclass(frozen=True)
+class ManifestShard:
+    """One shard as its folder's manifest records it, and where it is read from."""
+
+    url: str  # a local path or a URL, the folder's location joined with the shard's plain name
+    split: str
+    samples: int
+    size: int  # bytes
+    sha256: str
 
 
 def read_manifest(location: str | Path) -> dict:
-    """The manifest of a prepared folder (local directory or URL prefix). DataError when it is absent: the
-    prepare did not finish, or this is not a prepared folder."""
+    """The manifest of a prepared folder (local directory or URL prefix). DataError when it is absent (the prepare
+    did not finish, or this is not a prepared folder) or when its shard list is malformed: every shard needs a
+    plain shard file name of its split (`train-NNNNNN.tar`: a path or a URL there would be opened as one, and
+    webdataset runs a `pipe:` URL as a command), a sample count, a size and a sha256."""
     url = join_location(str(location), MANIFEST)
     try:
-        with wds.gopen(url) as f:
+        with open(url, "rb") if not _is_url(url) else wds.gopen(url) as f:
             manifest = json.loads(f.read())
     except (OSError, ValueError) as e:
         raise DataError(url, MANIFEST, "the manifest that prepare writes last (an unfinished or absent prepare "
@@ -472,55 +586,158 @@ def read_manifest(location: str | Path) -> dict:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_VERSION or not isinstance(
             manifest.get("shards"), list):
         raise DataError(url, "format", f"a shard manifest of format {FORMAT_VERSION}", reason="bad_manifest")
+    for i, shard in enumerate(manifest["shards"]):
+        _check_manifest_shard(url, i, shard)
     return manifest
 
 
-def split_shards(manifest: dict, split: str) -> list[dict]:
+def _check_manifest_shard(url: str, i: int, shard: Any) -> None:
+    def bad(field_: str, expected: str) -> DataError:
+        return DataError(url, f"shards[{i}]{field_}", expected, reason="bad_manifest")
+
+    if not isinstance(shard, dict):
+        raise bad("", f"an object with name, split, samples, bytes and sha256, got {shard!r}")
+    name = shard.get("name")
+    if not isinstance(name, str) or not _is_shard_name(name):
+        raise bad(".name", f"a plain shard file name, train-NNNNNN.tar or test-NNNNNN.tar (no path, no scheme), got "
+                  f"{name!r}")
+    if shard.get("split") != name.split("-")[0]:
+        raise bad(".split", f"'{name.split('-')[0]}', the split its name gives, got {shard.get('split')!r}")
+    for key in ("samples", "bytes"):
+        value = shard.get(key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise bad(f".{key}", f"a count >= 0, got {value!r}")
+    digest = shard.get("sha256")
+    if not isinstance(digest, str) or re.fullmatch(r"[0-9a-f]{64}", digest) is None:
+        raise bad(".sha256", f"a sha256 hex digest, got {digest!r}")
+
+
+def manifest_shards(location: str | Path, split: str) -> list[ManifestShard]:
+    """The shards of one split of a prepared folder, in name order, as its manifest records them."""
     if split not in SPLITS:
         raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
-    return [s for s in manifest["shards"] if s["split"] == split]
+    return [ManifestShard(url=join_location(str(location), s["name"]), split=s["split"], samples=s["samples"],
+                          size=s["bytes"], sha256=s["sha256"])
+            for s in read_manifest(location)["shards"] if s["split"] == split]
 
 
-def iter_records(url: str, expected_samples: int | None = None) -> Iterator[dict[str, Any]]:
-    """The raw samples (member suffix -> bytes, "__key__", "__url__") of one shard, in order. Tar errors and a
-    sample count other than the manifest's (a tar cut at a member boundary or past a bad header reads as a
-    shorter archive) raise DataError naming the shard."""
+# Local shards whose whole file hashed to its manifest's sha256 in this process, by path: (device, inode, size,
+# mtime_ns) when it was hashed, and that sha256. A file replaced or rewritten since has another identity.
+_VERIFIED: dict[str, tuple[tuple[int, int, int, int], str]] = {}
+
+
+def _open_local_shard(shard: ManifestShard) -> io.BufferedReader:
+    """The shard's file, opened, after its size and sha256 are checked against the manifest (DataError naming the
+    shard and the field otherwise). The hash is taken once per file per process, from the opened file itself, so
+    what was checked is what is read: each loader worker and rank hashes only the shards it opens (checking at
+    pipeline construction would have every worker hash the whole split), and later epochs reuse the result while
+    the file keeps its identity (device, inode, size, mtime)."""
+    try:
+        f = open(shard.url, "rb")
+    except FileNotFoundError:
+        raise DataError(shard.url, "size", f"{shard.size} bytes as manifest.json records, found no file",
+                        reason="missing_shard") from None
+    try:
+        st = os.fstat(f.fileno())
+        if st.st_size != shard.size:
+            raise DataError(shard.url, "size", f"{shard.size} bytes as manifest.json records, found {st.st_size} "
+                            "(a truncated, corrupt or other shard)", reason="truncated_shard")
+        identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        key = os.path.abspath(shard.url)
+        if _VERIFIED.get(key) != (identity, shard.sha256):
+            digest = _sha256(f)
+            if digest != shard.sha256:
+                raise _sha256_mismatch(shard, digest)
+            _VERIFIED[key] = (identity, shard.sha256)
+            f.seek(0)
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def _sha256(f: Any) -> str:
+    h = hashlib.sha256()
+    while chunk := f.read(1 << 20):
+        h.update(chunk)
+    return h.hexdigest()
+
+
+def _sha256_mismatch(shard: ManifestShard, digest: str) -> DataError:
+    return DataError(shard.url, "sha256", f"{shard.sha256} as manifest.json records, got {digest} (the shard was "
+                     "changed or replaced after prepare)", reason="corrupt_shard")
+
+
+class _HashingStream:
+    """A shard streamed from a URL, hashed and counted as it is read; `check` reads what the tar reader left (the
+    end-of-archive padding) and compares size and sha256 with the manifest."""
+
+    def __init__(self, shard: ManifestShard):
+        self.shard, self.raw = shard, wds.gopen(shard.url)
+        self.hash, self.size = hashlib.sha256(), 0
+
+    def read(self, n: int = -1) -> bytes:
+        data = self.raw.read(n)
+        self.hash.update(data)
+        self.size += len(data)
+        return data
+
+    def check(self) -> None:
+        while self.read(1 << 20):
+            pass
+        if self.size != self.shard.size:
+            raise DataError(self.shard.url, "size", f"{self.shard.size} bytes as manifest.json records, read "
+                            f"{self.size} (a truncated, corrupt or other shard)", reason="truncated_shard")
+        if self.hash.hexdigest() != self.shard.sha256:
+            raise _sha256_mismatch(self.shard, self.hash.hexdigest())
+
+    def close(self) -> None:
+        self.raw.close()
+
+
+def iter_records(shard: ManifestShard) -> Iterator[dict[str, Any]]:
+    """The raw samples (member suffix -> bytes, "__key__", "__url__", and "__split__": the shard's split, which
+    `decode_record` checks) of one shard, in order, checked against the manifest: a local shard's size and sha256
+    before its first sample (`_open_local_shard`); a URL's as it streams, so a mismatch there raises after its last
+    sample, while each sample's own digest still stops a corrupt one before it is yielded. Tar errors and a sample
+    count other than the manifest's raise DataError naming the shard too."""
     count, last = 0, None
     try:
-        with wds.gopen(url) as stream:
-            files = wds.tariterators.tar_file_expander([{"url": url, "stream": stream}])
+        stream = _HashingStream(shard) if _is_url(shard.url) else _open_local_shard(shard)
+        with contextlib.closing(stream):
+            files = wds.tariterators.tar_file_expander([{"url": shard.url, "stream": stream}])
             for record in wds.tariterators.group_by_keys(files):
                 last = record["__key__"]
                 count += 1
-                yield record
+                yield {**record, "__split__": shard.split}
+            if count != shard.samples:
+                raise DataError(shard.url, "samples", f"{shard.samples} samples as manifest.json records, read "
+                                f"{count} (truncated or corrupt shard)", reason="truncated_shard")
+            if isinstance(stream, _HashingStream):
+                stream.check()
     except DataError:
         raise
     except Exception as e:  # tarfile, gzip and I/O errors alike: the shard cannot be read past this point
         where = f"the sample after {last}" if last is not None else "its first sample"
         detail = str(e.args[0]).split(" @ ")[0] if e.args else ""  # webdataset appends " @ <stream>"
-        raise DataError(url, where, f"a readable tar archive ({type(e).__name__}: {detail})",
+        raise DataError(shard.url, where, f"a readable tar archive ({type(e).__name__}: {detail})",
                         reason="corrupt_shard") from e
-    if expected_samples is not None and count != expected_samples:
-        raise DataError(url, "samples", f"{expected_samples} samples as manifest.json records, read {count} "
-                        "(truncated or corrupt shard)", reason="truncated_shard")
 
 
 def decode_record(record: dict[str, Any]) -> Sample:
-    return decode_sample(record, record.get("__url__", "<memory>"))
+    """A record of `iter_records` -> its Sample, whose meta["split"] must be its shard's split (DataError naming
+    the shard and the sample otherwise: a shard of the other split put in its place)."""
+    shard = record.get("__url__", "<memory>")
+    sample = decode_sample(record, shard)
+    if sample.meta.get("split") != record["__split__"]:
+        raise DataError(shard, f"{record['__key__']}.meta.json split", f"'{record['__split__']}', the split of its "
+                        f"shard, got {sample.meta.get('split')!r}", reason="wrong_split")
+    return sample
 
 
 def read_samples(directory: str | Path, split: str) -> Iterator[Sample]:
-    """Every Sample of one split of a finished prepare, in the order written. Shards whose size differs from
-    the manifest's, or that fail any check while reading, raise DataError naming the shard."""
-    directory = str(directory)
-    manifest = read_manifest(directory)
-    for shard in split_shards(manifest, split):
-        url = join_location(directory, shard["name"])
-        if "://" not in url:
-            size = Path(url).stat().st_size if Path(url).exists() else None
-            if size != shard["bytes"]:
-                raise DataError(url, "size", f"{shard['bytes']} bytes as manifest.json records, found "
-                                f"{'no file' if size is None else size}", reason="truncated_shard")
-        for record in iter_records(url, shard["samples"]):
+    """Every Sample of one split of a finished prepare, in the order written, each shard checked as
+    `iter_records` says."""
+    for shard in manifest_shards(directory, split):
+        for record in iter_records(shard):
             yield decode_record(record)
-

@@ -1,6 +1,6 @@
 """The skip policy for bad input: a source raises pipeline.errors.DataError for anything malformed, and
-`SkipReport.handle` either re-raises it (`data.on_error=raise`) or counts it by reason (`skip`), so the manifest can
-say what was dropped and why.
+`SkipReport.handle` either re-raises it (`data.on_error=raise`) or records it (`skip`), so the manifest can say
+what was dropped and why: a count per reason, and every dropped file or sample with its reason.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ from pipeline.errors import DataError
 class SkipReport:
     on_error: OnError = OnError.skip
     counts: Counter = field(default_factory=Counter)
-    examples: dict[str, str] = field(default_factory=dict)  # first message per reason
+    # every drop, in the order met: {"reason", "message"}; the message names the file (or sample) and the field
+    entries: list[dict[str, str]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.on_error = OnError(self.on_error)
@@ -26,13 +27,18 @@ class SkipReport:
         if self.on_error == "raise":
             raise err
         self.counts[err.reason] += 1
-        self.examples.setdefault(err.reason, str(err))
+        self.entries.append({"reason": err.reason, "message": str(err)})
 
     def skip(self, reason: str, message: str = "") -> None:
-        """A sample dropped by design (too short a track, ...), never an error."""
+        """A sample dropped by design (too short a track, ...), never an error; listed where `message` says which."""
         self.counts[reason] += 1
         if message:
-            self.examples.setdefault(reason, message)
+            self.entries.append({"reason": reason, "message": message})
+
+    def merge(self, other: SkipReport) -> None:
+        """Add `other`'s drops after this report's (a work unit's report into the run's, in unit order)."""
+        self.counts.update(other.counts)
+        self.entries += other.entries
 
     def as_dict(self) -> dict:
-        return {"counts": dict(sorted(self.counts.items())), "examples": dict(sorted(self.examples.items()))}
+        return {"counts": dict(sorted(self.counts.items())), "entries": list(self.entries)}

@@ -1,8 +1,12 @@
 """The training reader: a webdataset pipeline that streams Samples from the shards of a prepared folder.
 
 Stages: shard list -> shard order shuffled by (seed, epoch), identically on every node -> split by node
-(torch.distributed rank) -> split by DataLoader worker -> tar records, each shard's sample count checked against
-the manifest -> a sample shuffle buffer seeded by (seed, epoch, rank, worker) -> decoded Samples.
+(torch.distributed rank) -> split by DataLoader worker -> tar records, each shard checked against the manifest
+(data_prep.shards.iter_records: a local shard's size and sha256 before its first record, a URL's as it streams,
+raising at the end of that shard; the sample count) -> a sample shuffle buffer seeded by (seed, epoch, rank, worker)
+-> decoded Samples, each checked to be of its shard's split. These checks are always on: there is no setting that
+skips a corrupt or misplaced shard (data.on_error is prepare's, for its input files), since a dataset other than the
+one prepared must not be trained or evaluated on.
 
 Shards are whole units of work per worker, so a DataLoader with more workers than shards leaves some idle, and
 under DDP every rank needs at least one shard. The epoch counters live in the pipeline object: with DataLoader
@@ -19,7 +23,7 @@ from typing import Any
 
 import webdataset as wds
 
-from data_prep.shards import decode_record, iter_records, join_location, read_manifest, split_shards
+from data_prep.shards import ManifestShard, decode_record, iter_records, manifest_shards
 from pipeline.config import Config
 from pipeline.scene import Sample
 
@@ -27,22 +31,21 @@ from pipeline.scene import Sample
 def shard_urls(location: str, split: str) -> tuple[list[str], dict[str, int]]:
     """The shard URLs of one split of a prepared folder (local directory or URL prefix that webdataset's
     gopen opens: http(s)://, gs://, ais://, ...), and each one's sample count from its manifest."""
-    shards = split_shards(read_manifest(location), split)
-    urls = [join_location(str(location), s["name"]) for s in shards]
-    return urls, dict(zip(urls, (s["samples"] for s in shards)))
+    shards = manifest_shards(location, split)
+    return [s.url for s in shards], {s.url: s.samples for s in shards}
 
 
-def _split_shards(location: str, split: str) -> tuple[list[str], dict[str, int]]:
-    """shard_urls for a split that must have shards to stream."""
-    urls, counts = shard_urls(location, split)
-    if not urls:
+def _split_shards(location: str, split: str) -> list[ManifestShard]:
+    """manifest_shards for a split that must have shards to stream."""
+    shards = manifest_shards(location, split)
+    if not shards:
         raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
-    return urls, counts
+    return shards
 
 
-def _expand_shards(src: Iterator[dict], expected: dict[str, int] | None) -> Iterator[dict[str, Any]]:
+def _expand_shards(src: Iterator[dict], shards: dict[str, ManifestShard]) -> Iterator[dict[str, Any]]:
     for item in src:
-        yield from iter_records(item["url"], None if expected is None else expected.get(item["url"]))
+        yield from iter_records(shards[item["url"]])
 
 
 class _SampleShuffle(wds.PipelineStage):
@@ -75,23 +78,22 @@ def epoch_shards(urls: list[str], *, seed: int = 0, epoch: int = 0) -> list[str]
     return [item["url"] for item in wds.DataPipeline(*_shard_stages(urls, True, seed, epoch))]
 
 
-def sample_pipeline(urls: list[str], *, expected_samples: dict[str, int] | None = None, shuffle: bool = True,
-                    shuffle_buffer: int = 512, seed: int = 0, decode: bool = True,
-                    first_epoch: int = 0) -> wds.DataPipeline:
-    """Samples from explicit shard URLs (anything webdataset opens, `pipe:` included). `expected_samples`
-    (url -> count) turns on the per-shard truncation check. Without shuffling, samples come in shard order,
-    each node and worker reading its share; shuffled, each pass over the pipeline is the next epoch's order,
-    the first pass being epoch `first_epoch`'s. `decode=False` stops before decoding: the raw records, in the
-    same order, for `decode_record` to turn into Samples (a resumed run skips records without decoding them)."""
-    if not urls:
-        raise ValueError("no shard URLs to read")
+def sample_pipeline(shards: list[ManifestShard], *, shuffle: bool = True, shuffle_buffer: int = 512, seed: int = 0,
+                    decode: bool = True, first_epoch: int = 0) -> wds.DataPipeline:
+    """Samples from a manifest's shards (data_prep.shards.manifest_shards), each checked against it. Without
+    shuffling, samples come in shard order, each node and worker reading its share; shuffled, each pass over the
+    pipeline is the next epoch's order, the first pass being epoch `first_epoch`'s. `decode=False` stops before
+    decoding: the raw records, in the same order, for `decode_record` to turn into Samples (a resumed run skips
+    records without decoding them)."""
+    if not shards:
+        raise ValueError("no shards to read")
     if shuffle and shuffle_buffer < 1:
         raise ValueError(f"shuffle_buffer: expected a positive size, got {shuffle_buffer}")
     if first_epoch < 0:
         raise ValueError(f"first_epoch: expected a count >= 0, got {first_epoch}")
     return wds.DataPipeline(
-        *_shard_stages(urls, shuffle, seed, first_epoch),
-        functools.partial(_expand_shards, expected=expected_samples),
+        *_shard_stages([s.url for s in shards], shuffle, seed, first_epoch),
+        functools.partial(_expand_shards, shards={s.url: s for s in shards}),
         _SampleShuffle(shuffle_buffer, seed, first_epoch) if shuffle else None,
         wds.map(decode_record) if decode else None,
     )
@@ -101,8 +103,7 @@ def training_stream(location: str, split: str = "train", *, shuffle: bool = True
                     seed: int = 0, decode: bool = True) -> wds.DataPipeline:
     """Samples of one split of a prepared folder, as an IterableDataset for torch's DataLoader
     (`batch_size=None` with a collate step composed on, or a `collate_fn` that takes lists of Samples)."""
-    urls, counts = _split_shards(location, split)
-    return sample_pipeline(urls, expected_samples=counts, shuffle=shuffle, shuffle_buffer=shuffle_buffer, seed=seed,
+    return sample_pipeline(_split_shards(location, split), shuffle=shuffle, shuffle_buffer=shuffle_buffer, seed=seed,
                            decode=decode)
 
 
@@ -112,13 +113,13 @@ def endless_samples(location: str, split: str = "train", *, shuffle_buffer: int 
     `skip` records: a resumed run's fast-forward. Whole epochs are skipped by the manifest's counts without
     opening a shard (an epoch's shards and their counts fix its length); the rest of the skip is read without
     decoding."""
-    urls, counts = _split_shards(location, split)
+    shards = _split_shards(location, split)
+    urls, counts = [s.url for s in shards], {s.url: s.samples for s in shards}
     first_epoch = 0
     while (length := sum(counts[u] for u in epoch_shards(urls, seed=seed, epoch=first_epoch))) and skip >= length:
         skip -= length
         first_epoch += 1
-    stream = sample_pipeline(urls, expected_samples=counts, shuffle_buffer=shuffle_buffer, seed=seed, decode=False,
-                             first_epoch=first_epoch)
+    stream = sample_pipeline(shards, shuffle_buffer=shuffle_buffer, seed=seed, decode=False, first_epoch=first_epoch)
 
     def records() -> Iterator[dict[str, Any]]:
         for epoch in itertools.count(first_epoch):

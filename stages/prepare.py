@@ -2,18 +2,23 @@
 
     python -m stages.prepare [--force] [recipe.yaml ...] [key=value ...]
 
-The source's work units run in a process pool (`data.processes`); their samples are written in unit order,
-so the same config gives byte-identical shards, on any x86-64 machine with the same packages and glibc: run as a
-command, the stage first re-runs itself with numpy's, OpenBLAS's and libm's CPU-specific code paths turned off
-(data_prep.numerics), since highway-env's simulation rounds differently on each. The manifest records the `data`
-config less `out` and `processes`, which change no shard. A finished output made with the same `data` config is
-left as it is unless --force is given.
+The source's work units run in a process pool (`data.processes`) whose workers die with the stage (Linux); their
+samples are written in unit order, so the same config gives byte-identical shards, on any x86-64 machine with the
+same packages and glibc: run as a command, the stage first re-runs itself with numpy's, OpenBLAS's and libm's
+CPU-specific code paths turned off (data_prep.numerics), since highway-env's simulation rounds differently on each.
+The manifest records the `data` config less `out` and `processes`, which change no shard, and the fingerprint of
+the input files (data_prep.inputs). A finished output made with the same config from the same input files is left
+as it is unless --force is given. The new output is written beside the old one and replaces it whole only once
+complete (data_prep.shards.staged_folder): a failed or killed run leaves the old one as it was. Both splits must
+get samples: an empty one is a DataError naming it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
+import signal
 import sys
 import time
 
@@ -30,6 +35,7 @@ from typing import Any
 from tqdm import tqdm
 
 from data_prep import shards, sources
+from data_prep.inputs import input_fingerprint
 from data_prep.skips import SkipReport
 from pipeline.config import Config, to_dict
 from pipeline.errors import ConfigError, DataError
@@ -48,6 +54,7 @@ class _UnitResult:
 
 
 _worker_cfg: Config | None = None
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def _init_worker(cfg: Config) -> None:
@@ -55,13 +62,40 @@ def _init_worker(cfg: Config) -> None:
     _worker_cfg = cfg
 
 
+def _init_pool_worker(cfg: Config) -> None:
+    _die_with_parent()
+    _init_worker(cfg)
+
+
+def _die_with_parent() -> None:
+    """Have the kernel kill this pool worker when its parent dies, so that a killed prepare (kill -9 included)
+    leaves no workers behind: Linux's prctl(PR_SET_PDEATHSIG); elsewhere nothing is done. SIGKILL, since a worker
+    holds nothing to clean up (its results were for the parent, which is gone) and no library's handler may keep it
+    alive. The signal comes when the thread that forked the worker ends: ProcessPoolExecutor forks its workers in
+    the thread that submits the work, here the one running `prepare`."""
+    if not sys.platform.startswith("linux"):
+        return
+    parent = os.getppid()
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    if os.getppid() != parent:  # the parent died before the request was made
+        os._exit(1)
+
+
 def _run_unit(unit: Any) -> _UnitResult:
-    """One work unit -> its encoded samples. A DataError that escapes the source drops the whole unit
-    (on_error=skip, counted by its reason) or stops the run (raise)."""
+    """One work unit -> its encoded samples. A DataError that escapes the source drops the whole unit, one that
+    encoding a sample raises (a value float32 cannot hold) drops that sample: counted by its reason
+    (on_error=skip), or the run stops (raise)."""
     cfg = _worker_cfg
     report = SkipReport(cfg.data.on_error)
+    samples = []
     try:
-        samples = [shards.encode_sample(s) for s in sources.get_source(cfg.data.source).unit_samples(unit, cfg, report)]
+        for sample in sources.get_source(cfg.data.source).unit_samples(unit, cfg, report):
+            try:
+                samples.append(shards.encode_sample(sample))
+            except DataError as err:
+                report.handle(err)
     except DataError as err:
         if report.on_error == "raise":
             return _UnitResult(error=(err.file, err.field, err.expected, err.reason))
@@ -79,25 +113,22 @@ def _unit_results(cfg: Config, units: list) -> Iterator[Iterator[_UnitResult]]:
         _init_worker(cfg)
         yield map(_run_unit, units)
         return
-    with ProcessPoolExecutor(min(processes, len(units)), initializer=_init_worker, initargs=(cfg,)) as pool:
+    with ProcessPoolExecutor(min(processes, len(units)), initializer=_init_pool_worker, initargs=(cfg,)) as pool:
         try:
             yield pool.map(_run_unit, units)
         finally:
             pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _merge(total: SkipReport, part: SkipReport) -> None:
-    total.counts.update(part.counts)
-    for reason, message in part.examples.items():
-        total.examples.setdefault(reason, message)
-
-
 def prepare(cfg: Config, force: bool = False) -> dict:
     """Write the shards and manifest for `cfg.data` (unless they are current); returns the manifest."""
-    config = {"data": {k: v for k, v in to_dict(cfg)["data"].items() if k not in _NOT_CONTENT}}
+    config = {"data": {k: v for k, v in to_dict(cfg)["data"].items() if k not in _NOT_CONTENT},
+              "inputs": input_fingerprint(cfg.data)}
     out = cfg.data.out
+    shards.remove_leftovers(out)
     if not force and shards.is_current(out, config):
-        print(f"{out}: up to date (same data config and content hash); --force rewrites it", file=sys.stderr)
+        print(f"{out}: up to date (same data config, input files and content hash); --force rewrites it",
+              file=sys.stderr)
         return shards.read_manifest(out)
     report = SkipReport(cfg.data.on_error)
     units = list(sources.get_source(cfg.data.source).work_units(cfg))
@@ -105,17 +136,30 @@ def prepare(cfg: Config, force: bool = False) -> dict:
         units = units[: cfg.data.max_files]
     if not units:
         raise ConfigError(f"data.source={cfg.data.source}: no work units (data.root='{cfg.data.root}')")
-    with shards.DatasetWriter(out, cfg.data.samples_per_shard) as writer, _unit_results(cfg, units) as results:
-        with tqdm(total=len(units), desc=f"prepare {cfg.data.source}", unit="unit", file=sys.stderr) as progress:
+    with shards.staged_folder(out) as staging, shards.DatasetWriter(staging, cfg.data.samples_per_shard) as writer:
+        with _unit_results(cfg, units) as results, tqdm(total=len(units), desc=f"prepare {cfg.data.source}",
+                                                        unit="unit", file=sys.stderr) as progress:
             for result in results:
                 if result.error is not None:
                     raise DataError(*result.error)
                 for sample in result.samples:
                     writer.write(sample)
-                _merge(report, result.report)
+                report.merge(result.report)
                 progress.set_postfix(writer.counts(), refresh=False)
                 progress.update()
+        _require_every_split(cfg, writer.counts(), report)
         return writer.finish(config, report.as_dict())
+
+
+def _require_every_split(cfg: Config, counts: dict[str, int], report: SkipReport) -> None:
+    """Training needs a train split and evaluation a test split: an empty one is an error naming it and the input."""
+    for split in shards.SPLITS:
+        if counts[split] == 0:
+            skipped = ", ".join(f"{n} {reason}" for reason, n in sorted(report.counts.items())) or "none"
+            raise DataError(cfg.data.root or f"data.source={cfg.data.source}", f"splits.{split}",
+                            f"at least one {split} sample from data.source={cfg.data.source}, got none ("
+                            + "; ".join(f"{s}: {n}" for s, n in counts.items()) + f" samples; skipped: {skipped})",
+                            reason="empty_split")
 
 
 def _log_run(cfg: Config, manifest: dict, seconds: float) -> None:
@@ -138,7 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     force = "--force" in args
     cfg = parse_args([a for a in args if a != "--force"])
     start = time.perf_counter()
-    with exit_on((DataError, ConfigError), 1):
+    with exit_on():
         manifest = prepare(cfg, force=force)
     seconds = time.perf_counter() - start
     splits = "; ".join(f"{s}: {manifest['splits'][s]['samples']} samples in {manifest['splits'][s]['shards']} shards"

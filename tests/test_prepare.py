@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import tarfile
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
@@ -105,8 +106,9 @@ def test_prepare_writes_what_the_source_made(tmp_path, units):
     assert manifest["splits"]["test"] == {"samples": 2, "shards": 1, "sources": {"synthetic": 2}}
     assert manifest["sources"] == {"synthetic": {"train": 11, "test": 2}}
     data = to_dict(cfg)["data"]
-    assert manifest["config"] == {"data": {k: v for k, v in data.items() if k not in ("out", "processes")}}
-    assert manifest["skipped"] == {"counts": {}, "examples": {}}
+    assert manifest["config"] == {"data": {k: v for k, v in data.items() if k not in ("out", "processes")},
+                                  "inputs": {}}  # the source reads no data.root
+    assert manifest["skipped"] == {"counts": {}, "entries": []}
     assert shard_files(tmp_path / "out") == ["test-000000.tar", "train-000000.tar", "train-000001.tar",
                                              "train-000002.tar"]
     for split in ("train", "test"):
@@ -132,7 +134,8 @@ def test_skip_drops_and_counts_by_reason(tmp_path, units, processes):
                {"split": "test", "samples": 3, "bad": [0]})
     manifest = prepare(config(tmp_path / "out", f"data.processes={processes}"))
     assert manifest["skipped"]["counts"] == {"nan_position": 3, "truncated_xml": 1}
-    assert "u1.xml: field 'lanelet'" in manifest["skipped"]["examples"]["truncated_xml"]
+    assert [e["message"] for e in manifest["skipped"]["entries"] if e["reason"] == "truncated_xml"] == [
+        "u1.xml: field 'lanelet': expected a closed lanelet"]
     assert manifest["splits"]["train"]["samples"] == 3 and manifest["splits"]["test"]["samples"] == 2
     assert keys(shards.read_samples(tmp_path / "out", "train")) == keys(expected_samples(us, "train"))
 
@@ -181,7 +184,7 @@ def test_unknown_source_names_the_known_ones(tmp_path, capsys):
         sources.get_source("nope")
     with pytest.raises(SystemExit) as e:
         main(["data.source=nope", f"data.out={tmp_path / 'out'}"])
-    assert e.value.code == 1 and "data.source: unknown source 'nope'" in capsys.readouterr().err
+    assert e.value.code == 2 and "data.source: unknown source 'nope'" in capsys.readouterr().err
 
 
 def test_bad_settings_are_config_errors(tmp_path, units):
@@ -195,27 +198,26 @@ def test_bad_settings_are_config_errors(tmp_path, units):
         prepare(config(tmp_path / "out"))
 
 
-def assert_unfinished(out: Path, per_shard: int = 4) -> None:
-    """No manifest, and every file named like a shard is a whole shard."""
-    assert not (out / "manifest.json").exists()
-    for name in shard_files(out):
+def assert_unfinished(folder: Path, per_shard: int = 4) -> None:
+    """No manifest, and every file named like a shard is a whole tar of `per_shard` samples."""
+    assert not (folder / "manifest.json").exists()
+    for name in shard_files(folder):
         if not name.startswith("."):
-            assert len(list(shards.iter_records(str(out / name), per_shard))) == per_shard
+            with tarfile.open(folder / name) as tar:
+                assert len({m.name.split(".")[0] for m in tar.getmembers()}) == per_shard, name
     with pytest.raises(DataError, match="manifest.json"):
-        list(shards.read_samples(out, "train"))
+        list(shards.read_samples(folder, "train"))
 
 
-def test_failed_prepare_leaves_whole_shards_and_no_manifest(tmp_path, units):
+def test_failed_prepare_leaves_no_output_and_no_staging_folder(tmp_path, units):
     units({"split": "train", "samples": 6}, {"split": "train", "samples": 3},
           {"split": "train", "samples": 3, "fail_at": 2})
-    out = tmp_path / "out"
     with pytest.raises(RuntimeError, match="interrupted"):
-        prepare(config(out))
-    assert shard_files(out) == ["train-000000.tar", "train-000001.tar"]  # the third, begun, was removed
-    assert_unfinished(out)
+        prepare(config(tmp_path / "out"))
+    assert list(tmp_path.iterdir()) == []
 
 
-def test_killed_prepare_leaves_whole_shards_and_no_manifest(tmp_path, units):
+def test_killed_prepare_leaves_whole_shards_in_its_staging_folder_which_the_next_run_removes(tmp_path, units):
     specs = [{"split": "train", "samples": 6}, {"split": "test", "samples": 1},
              {"split": "train", "samples": 3, "kill_at": 1}]
     out = tmp_path / "out"
@@ -224,10 +226,13 @@ def test_killed_prepare_leaves_whole_shards_and_no_manifest(tmp_path, units):
               f"t.prepare(t.config(t.Path({str(out)!r})))")
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, timeout=120)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
-    assert [n for n in shard_files(out) if not n.startswith(".")] == ["train-000000.tar"]
-    assert_unfinished(out)
+    (staging,) = tmp_path.iterdir()
+    assert staging.name.startswith(".out.staging-") and not out.exists()
+    assert [n for n in shard_files(staging) if not n.startswith(".")] == ["train-000000.tar"]
+    assert_unfinished(staging)
     units(*[{k: v for k, v in s.items() if k != "kill_at"} for s in specs])
-    manifest = prepare(config(out))  # a new run clears the leftovers (hidden temporary shards included)
+    manifest = prepare(config(out))
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # the leftover staging folder is gone
     assert shard_files(out) == [s["name"] for s in manifest["shards"]] == ["test-000000.tar", "train-000000.tar",
                                                                            "train-000001.tar", "train-000002.tar"]
 
@@ -241,7 +246,7 @@ def test_a_dead_worker_fails_the_run(tmp_path, units):
 
 
 def test_manifest_is_plain_json_with_the_config(tmp_path, units):
-    units({"split": "train", "samples": 2})
+    units({"split": "train", "samples": 2}, {"split": "test", "samples": 1})
     prepare(config(tmp_path / "out", "data.render.width=32"))
     doc = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert doc["config"]["data"]["render"]["width"] == 32 and doc["config"]["data"]["source"] == "synthetic"

@@ -15,9 +15,10 @@ from data_prep.numerics import GLIBC_HWCAPS, MARK, numpy_dispatch_targets, pinne
 
 REPO = Path(__file__).resolve().parent.parent
 # intersection-v0's first episode rounds differently both without AVX-512 (numpy's SVML kernels) and with another
-# BLAS kernel (the builder's frame changes), so it shows either dependence on a machine that has the other.
-TINY = ["data.highway_env.envs=[intersection-v0]", "data.highway_env.episodes_per_env=1",
-        "data.highway_env.test_episodes_per_env=0", "data.processes=1"]
+# BLAS kernel (the builder's frame changes), so it shows either dependence on a machine that has the other; the
+# second is the test split, which prepare requires.
+TINY = ["data.highway_env.envs=[intersection-v0]", "data.highway_env.episodes_per_env=2",
+        "data.highway_env.test_episodes_per_env=1", "data.processes=1"]
 OLDER_CPU = {  # a CPU without AVX-512, with Sandy Bridge BLAS kernels and without FMA (libm's SSE2 builds)
     "NPY_DISABLE_CPU_FEATURES": " ".join(t for t in numpy_dispatch_targets() if "512" in t or t == "X86_V4"),
     "OPENBLAS_CORETYPE": "Sandybridge",

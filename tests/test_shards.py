@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 
 from data_prep import shards
-from data_prep.stream import sample_pipeline, shard_urls, training_stream
+from data_prep.stream import shard_urls, training_stream
 from pipeline.errors import DataError
 from pipeline.scene import Lane, Sample
 from tests.factories import assert_same, flip_byte, random_sample
@@ -23,7 +23,7 @@ def write_dataset(directory: Path, samples: list[Sample], per_shard: int = 3) ->
     with shards.DatasetWriter(directory, per_shard) as writer:
         for s in samples:
             writer.write(shards.encode_sample(s))
-        return writer.finish({"data": {"made_by": "test"}}, {"counts": {}, "examples": {}})
+        return writer.finish({"data": {"made_by": "test"}}, {"counts": {}, "entries": []})
 
 
 @pytest.fixture
@@ -137,30 +137,34 @@ def test_truncated_shard_is_refused_naming_it(dataset, where):
     with pytest.raises(DataError, match="train-000001.tar") as e:
         list(shards.read_samples(directory, "train"))
     assert e.value.field == "size"
-    # Without the size check (a URL), the stream's per-shard checks still refuse it.
-    urls, counts = shard_urls(str(directory), "train")
+    # Streamed from a URL, where the size is known only at the end, the per-shard checks refuse it as it reads.
     with pytest.raises(DataError, match="train-000001.tar"):
-        list(sample_pipeline(urls, expected_samples=counts, shuffle=False))
+        list(training_stream(f"file://{directory}", "train", shuffle=False))
 
 
 def test_corrupt_member_is_refused_naming_shard_and_sample(dataset):
+    """Locally the shard's hash refuses it before any sample; streamed from a URL, the sample's own digest does."""
     directory, _, _ = dataset
     path = directory / "train-000000.tar"
     header, data, name = next(o for o in _tar_offsets(path) if o[2] == "00000001.expert.npy")
-    flip_byte(path, data + 130)  # inside the array values: only the digest can tell
-    with pytest.raises(DataError, match=r"train-000000\.tar: field '00000001\.sha256'"):
+    flip_byte(path, data + 130)  # inside the array values: only a digest can tell
+    with pytest.raises(DataError, match=r"train-000000\.tar: field 'sha256'"):
         list(shards.read_samples(directory, "train"))
+    with pytest.raises(DataError, match=r"train-000000\.tar: field '00000001\.sha256'"):
+        list(training_stream(f"file://{directory}", "train", shuffle=False))
 
 
 @pytest.mark.parametrize("member, field", [(0, "'samples'"), (5, r"'00000001\.sha256'")])
 def test_corrupt_tar_header_is_refused_naming_shard(dataset, member, field):
     """The header of the second sample's first member (the archive seems to end between samples) or of a
-    later one (the sample seems cut short)."""
+    later one (the sample seems cut short), as a URL stream meets it (locally the shard's hash refuses it first)."""
     directory, _, _ = dataset
     path = directory / "train-000000.tar"
     header, _, _ = [o for o in _tar_offsets(path) if o[2].startswith("00000001.")][member]
     flip_byte(path, header + 3)  # a name byte: the header checksum fails and tarfile ends the archive there
     with pytest.raises(DataError, match=rf"train-000000\.tar: field {field}"):
+        list(training_stream(f"file://{directory}", "train", shuffle=False))
+    with pytest.raises(DataError, match=r"train-000000\.tar: field 'sha256'"):
         list(shards.read_samples(directory, "train"))
 
 

@@ -211,7 +211,7 @@ def test_resuming_skips_whole_epochs_without_opening_their_shards(data_dir, tmp_
     import data_prep.stream as stream
 
     opened = []
-    monkeypatch.setattr(stream, "iter_records", lambda url, n: opened.append(url) or shards.iter_records(url, n))
+    monkeypatch.setattr(stream, "iter_records", lambda shard: opened.append(shard.url) or shards.iter_records(shard))
     cfg = config(data_dir, tmp_path, "loss.use_field=false")
     uninterrupted = _keys(TrainBatches(cfg, str(data_dir)), 8)  # 32 records: epochs 0 and 1, then 8 of epoch 2
     opened.clear()
