@@ -24,6 +24,7 @@ import numpy as np
 from pipeline.errors import DataError
 
 # Max-speed sign ids: Germany (StVO 274) and the USA (MUTCD R2-1), as CommonRoad 2020a writes them.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 MAX_SPEED_SIGN_IDS = frozenset({"274", "R2-1"})
 
 # CommonRoad obstacle types -> pipeline.scene.AGENT_TYPES.
@@ -160,8 +161,8 @@ class _Reader:
             value = float(el.text)
         except ValueError:
             raise self.fail(f"{where}/{sub}", f"a number, got '{el.text.strip()}'", "bad_number") from None
-        if not math.isfinite(value):
-            raise self.fail(f"{where}/{sub}", f"a finite number, got {el.text.strip()}", "non_finite")
+        if not math.isfinite(value) or abs(value) > FLOAT32_MAX:  # the shards store float32
+            raise self.fail(f"{where}/{sub}", f"a finite number float32 can hold, got {el.text.strip()}", "non_finite")
         return value
 
     def scenario(self) -> XmlScenario:

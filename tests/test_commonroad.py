@@ -274,6 +274,8 @@ BAD_CASES = {
             "non_finite"),
     "inf": (GOOD.replace("<exact>0.0</exact></orientation>", "<exact>inf</exact></orientation>", 1),
             "obstacle[id=10]/initialState/orientation/exact", "non_finite"),
+    "beyond_float32": (GOOD.replace("<x>6.0</x>", "<x>1e39</x>"),
+                       "obstacle[id=10]/trajectory/state[0]/position/point/x", "non_finite"),
     "empty_network": (scenario(obstacle("10", ego_xy(3))), "lanelet", "empty_lanelet_network"),
     "zero_box": (GOOD.replace("<width>1.8</width>", "<width>0.0</width>"), "obstacle[id=10]/shape/rectangle/width",
                  "zero_size_box"),
