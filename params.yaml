@@ -191,3 +191,5 @@ export:
 tracking:
   tracking_uri: ''
   experiment: reflectdrive2
+  required: true
+  timeout_s: 5

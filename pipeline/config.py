@@ -441,6 +441,11 @@ class ExportConfig:
 class TrackingConfig:
     tracking_uri: str = ""  # empty: MLFLOW_TRACKING_URI or sqlite:///mlruns.db in the repo
     experiment: str = "reflectdrive2"
+    required: bool = True  # false: a store that does not answer is replaced by sqlite:///mlruns.db, with a warning
+    timeout_s: int = 5  # the store must answer its first request within this, on one try (MLflow's retries off)
+
+    def __post_init__(self) -> None:
+        _require(self.timeout_s >= 1, "tracking.timeout_s", ">= 1", self.timeout_s)
 
 
 @dataclass(frozen=True)

@@ -1,37 +1,181 @@
-"""MLflow helpers: one place that decides where runs go and how a stage opens one."""
+"""MLflow for the stages: which store runs go to, opening it, and a stage's run.
+
+`open_store` runs once per process and store, before a stage's work (start_run and the SFT logger call it too):
+- The store's first request gets `tracking.timeout_s` and no retries; MLflow's HTTP client would otherwise retry
+  with backoff for about four minutes before failing. A store that does not answer is a ConfigError naming its URI,
+  or, with `tracking.required=false`, a warning and the local sqlite store instead.
+- Runs carry their host and process id as tags (`process_tags`). A run of the experiment left RUNNING by a process
+  of this host that is gone (kill -9, an OOM kill) is set to KILLED.
+- A sqlite store is opened under a file lock: two processes creating its tables at once break its migration.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import hashlib
+import logging
 import os
+import socket
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from pipeline.config import Config, flat_params
+from pipeline.config import Config, TrackingConfig, flat_params
+from pipeline.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+HOST_TAG, PID_TAG = "process.host", "process.pid"
+
+log = logging.getLogger(__name__)
+
+# (configured URI, experiment, required, timeout) -> the URI this process's runs go to
+_opened: dict[tuple[str, str, bool, int], str] = {}
 
 
-def tracking_uri(cfg: Config) -> str:
-    if cfg.tracking.tracking_uri:
-        return cfg.tracking.tracking_uri
-    return os.environ.get("MLFLOW_TRACKING_URI", f"sqlite:///{REPO_ROOT / 'mlruns.db'}")
+def local_store_uri() -> str:
+    return f"sqlite:///{REPO_ROOT / 'mlruns.db'}"
+
+
+def process_tags() -> dict[str, str]:
+    """Which process a run belongs to: what `open_store` reads to tell a dead run from a live one."""
+    return {HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid())}
+
+
+def open_store(cfg: Config) -> str:
+    """Check the configured store answers (else fall back or raise), create the experiment, close the runs of dead
+    processes; -> the URI runs go to. Stages call it before any work; later calls return the first answer."""
+    t = cfg.tracking
+    uri, label = _configured(cfg)
+    key = (uri, t.experiment, t.required, t.timeout_s)
+    if key not in _opened:
+        local = local_store_uri()
+        try:
+            experiment_id = _open(uri, label, t)
+        except ConfigError as err:
+            if uri == local:
+                raise
+            if t.required:
+                raise ConfigError(f"{err}; tracking.required=false logs to {local} instead") from None
+            log.warning("%s; tracking.required=false, so this run logs to %s instead", err, local)
+            uri, experiment_id = local, _open(local, f"the local store {local}", t)
+        _kill_runs_of_dead_processes(uri, experiment_id)
+        _opened[key] = uri
+    return _opened[key]
 
 
 @contextlib.contextmanager
 def start_run(cfg: Config, stage: str, tags: dict | None = None) -> Iterator[object]:
     """Open an MLflow run named after the stage, with every config value logged as a param."""
-    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    uri = open_store(cfg)
     import mlflow
 
-    mlflow.set_tracking_uri(tracking_uri(cfg))
-    if mlflow.get_experiment_by_name(cfg.tracking.experiment) is None:
-        mlflow.create_experiment(
-            cfg.tracking.experiment, artifact_location=(REPO_ROOT / "mlartifacts").as_uri()
-        )
+    mlflow.set_tracking_uri(uri)
     mlflow.set_experiment(cfg.tracking.experiment)
-    with mlflow.start_run(run_name=stage, tags={"stage": stage, **(tags or {})}) as run:
+    with mlflow.start_run(run_name=stage, tags={"stage": stage, **process_tags(), **(tags or {})}) as run:
         params = flat_params(cfg)
         for i in range(0, len(params), 100):  # MLflow takes at most 100 params per batch
             mlflow.log_params(dict(list(params.items())[i : i + 100]))
         yield run
+
+
+def _configured(cfg: Config) -> tuple[str, str]:
+    """The store's URI, and it as messages name it: with the setting it came from."""
+    if uri := cfg.tracking.tracking_uri:
+        return uri, f"tracking.tracking_uri={uri}"
+    if uri := os.environ.get("MLFLOW_TRACKING_URI"):
+        return uri, f"MLFLOW_TRACKING_URI={uri}"
+    return local_store_uri(), f"the local store {local_store_uri()}"
+
+
+def _open(uri: str, label: str, t: TrackingConfig) -> str:
+    """The store's first requests, each on one try within t.timeout_s: find or create the experiment; -> its id."""
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    from mlflow.tracking import MlflowClient
+
+    try:
+        with _sqlite_lock(uri), _one_try(t.timeout_s):
+            client = MlflowClient(uri)  # a sqlite store creates or migrates its tables here
+            found = client.get_experiment_by_name(t.experiment)
+            if found is not None:
+                return found.experiment_id
+            return client.create_experiment(t.experiment, artifact_location=(REPO_ROOT / "mlartifacts").as_uri())
+    except Exception as err:  # refused, timed out, an HTTP error, an unreadable file: all are "cannot log here"
+        raise ConfigError(f"{label}: the MLflow store does not answer ({_root_cause(err)}; one try within "
+                          f"tracking.timeout_s={t.timeout_s})") from None
+
+
+@contextlib.contextmanager
+def _one_try(timeout_s: int) -> Iterator[None]:
+    """MLflow's HTTP client reads its retry count and timeout from the environment at each request."""
+    wanted = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": str(timeout_s)}
+    saved = {name: os.environ.get(name) for name in wanted}
+    os.environ.update(wanted)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+@contextlib.contextmanager
+def _sqlite_lock(uri: str) -> Iterator[None]:
+    """An exclusive lock per sqlite file, held while the store is first opened (tables created or migrated, the
+    experiment created). Kept in the temp dir, not beside the database, so it leaves no file in the repo."""
+    from sqlalchemy.engine import make_url
+
+    database = make_url(uri).database if uri.startswith("sqlite:") else None
+    if not database:  # not sqlite, or an in-memory database: nothing shared to guard
+        yield
+        return
+    digest = hashlib.sha256(os.path.realpath(database).encode()).hexdigest()[:16]
+    with open(Path(tempfile.gettempdir()) / f"reflectdrive2-mlflow-{digest}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+def _kill_runs_of_dead_processes(uri: str, experiment_id: str) -> None:
+    from mlflow.tracking import MlflowClient
+
+    client, host = MlflowClient(uri), socket.gethostname()
+    running, token = [], None
+    while True:
+        page = client.search_runs([experiment_id], "attributes.status = 'RUNNING'", max_results=1000,
+                                  page_token=token)
+        running.extend(page)
+        token = page.token
+        if not token:
+            break
+    for run in running:
+        tags = run.data.tags
+        pid = tags.get(PID_TAG, "")
+        if tags.get(HOST_TAG) == host and pid.isdigit() and not _alive(int(pid)):
+            client.set_terminated(run.info.run_id, "KILLED")  # end time: now
+            log.warning("MLflow run %s (%s) was left RUNNING by process %s on %s, which is gone: marked KILLED",
+                        run.info.run_id, run.info.run_name, pid, host)
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process `pid` exists here. A dead run's pid taken by a new process reads as alive: that run stays
+    RUNNING until the new process is gone too."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _root_cause(err: BaseException) -> str:
+    """The innermost error of a chain (e.g. "[Errno 111] Connection refused" under MLflow's and requests' wrappers),
+    on one line."""
+    seen = {id(err)}
+    while (inner := err.__cause__ or err.__context__) is not None and id(inner) not in seen:
+        err = inner
+        seen.add(id(err))
+    text = " ".join(str(err).split())
+    return (text[:200] + "...") if len(text) > 200 else (text or type(err).__name__)

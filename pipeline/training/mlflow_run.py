@@ -1,10 +1,9 @@
 """MLflow for the SFT run: Lightning's MLFlowLogger on pipeline.tracking's store (per-step metrics from rank 0),
 the run's params, and its results. A resumed run logs into the MLflow run its checkpoint names, when that run is
-in the store."""
+in the store, and is RUNNING again under this process's tags."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import lightning.pytorch as L
@@ -12,7 +11,7 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
 
 from pipeline.config import Config, flat_params
-from pipeline.tracking import REPO_ROOT, tracking_uri
+from pipeline.tracking import REPO_ROOT, open_store, process_tags
 
 _BATCH = 100  # MLflow takes at most 100 params per call
 
@@ -28,11 +27,27 @@ def _run_exists(uri: str, run_id: str) -> bool:
 
 
 def sft_logger(cfg: Config, resume_run_id: str | None = None) -> MLFlowLogger:
-    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    uri = tracking_uri(cfg)
+    """The run's logger, on the store pipeline.tracking.open_store checked (a store that does not answer stops the
+    run here, before training)."""
+    uri = open_store(cfg)
     run_id = resume_run_id if resume_run_id and _run_exists(uri, resume_run_id) else None
+    if run_id:
+        _reopen(uri, run_id)
     return MLFlowLogger(experiment_name=cfg.tracking.experiment, run_name="sft", tracking_uri=uri,
-                        tags={"stage": "sft"}, artifact_location=(REPO_ROOT / "mlartifacts").as_uri(), run_id=run_id)
+                        tags={"stage": "sft", **process_tags()}, artifact_location=(REPO_ROOT / "mlartifacts").as_uri(),
+                        run_id=run_id)
+
+
+@rank_zero_only
+def _reopen(uri: str, run_id: str) -> None:
+    """A resumed run is this process's now: RUNNING, under its host and pid (the run it continues may have been
+    marked KILLED when its process died)."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    client.update_run(run_id, status="RUNNING")
+    for key, value in process_tags().items():
+        client.set_tag(run_id, key, value)
 
 
 class MLflowParams(L.Callback):
