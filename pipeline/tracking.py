@@ -37,6 +37,13 @@ def local_store_uri() -> str:
     return f"sqlite:///{REPO_ROOT / 'mlruns.db'}"
 
 
+def artifact_location(uri: str) -> str:
+    """Where a new experiment of the store `uri` keeps its artifacts: `mlartifacts/` beside a sqlite store's file
+    (for the default store, the repo's), else the repo's."""
+    database = _sqlite_file(uri)
+    return ((Path(os.path.realpath(database)).parent if database else REPO_ROOT) / "mlartifacts").as_uri()
+
+
 def process_tags() -> dict[str, str]:
     """Which process a run belongs to: what `open_store` reads to tell a dead run from a live one."""
     return {HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid())}
@@ -99,7 +106,7 @@ def _open(uri: str, label: str, t: TrackingConfig) -> str:
             found = client.get_experiment_by_name(t.experiment)
             if found is not None:
                 return found.experiment_id
-            return client.create_experiment(t.experiment, artifact_location=(REPO_ROOT / "mlartifacts").as_uri())
+            return client.create_experiment(t.experiment, artifact_location=artifact_location(uri))
     except Exception as err:  # refused, timed out, an HTTP error, an unreadable file: all are "cannot log here"
         raise ConfigError(f"{label}: the MLflow store does not answer ({_root_cause(err)}; one try within "
                           f"tracking.timeout_s={t.timeout_s})") from None
@@ -125,9 +132,7 @@ def _one_try(timeout_s: int) -> Iterator[None]:
 def _sqlite_lock(uri: str) -> Iterator[None]:
     """An exclusive lock per sqlite file, held while the store is first opened (tables created or migrated, the
     experiment created). Kept in the temp dir, not beside the database, so it leaves no file in the repo."""
-    from sqlalchemy.engine import make_url
-
-    database = make_url(uri).database if uri.startswith("sqlite:") else None
+    database = _sqlite_file(uri)
     if not database:  # not sqlite, or an in-memory database: nothing shared to guard
         yield
         return
@@ -135,6 +140,15 @@ def _sqlite_lock(uri: str) -> Iterator[None]:
     with open(Path(tempfile.gettempdir()) / f"reflectdrive2-mlflow-{digest}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         yield
+
+
+def _sqlite_file(uri: str) -> str | None:
+    """The database file of a sqlite store's URI; None for other stores and in-memory databases."""
+    from sqlalchemy.engine import make_url
+
+    if not uri.startswith("sqlite:"):
+        return None
+    return make_url(uri).database or None
 
 
 def _kill_runs_of_dead_processes(uri: str, experiment_id: str) -> None:

@@ -108,12 +108,14 @@ def test_a_check_timeout_under_one_second_is_refused_naming_the_setting():
         load_config(["tracking.timeout_s=0"], path=None)
 
 
-def test_a_sqlite_store_in_a_tmp_dir_passes_the_check_and_gets_the_experiment(tmp_path):
+def test_a_sqlite_store_in_a_tmp_dir_passes_the_check_and_gets_the_experiment_with_artifacts_beside_it(
+        tmp_path):
     from mlflow.tracking import MlflowClient
 
     uri = sqlite_uri(tmp_path)
     assert open_store(tracking(uri)) == uri
-    assert MlflowClient(uri).get_experiment_by_name("faults") is not None
+    experiment = MlflowClient(uri).get_experiment_by_name("faults")
+    assert experiment.artifact_location == (tmp_path / "mlartifacts").as_uri()  # beside the store, not in the repo
 
 
 # --- runs of processes that are gone ----------------------------------------------------------------------------

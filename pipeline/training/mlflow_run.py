@@ -11,7 +11,7 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
 
 from pipeline.config import Config, flat_params
-from pipeline.tracking import REPO_ROOT, open_store, process_tags
+from pipeline.tracking import artifact_location, open_store, process_tags
 
 _BATCH = 100  # MLflow takes at most 100 params per call
 
@@ -34,7 +34,7 @@ def sft_logger(cfg: Config, resume_run_id: str | None = None) -> MLFlowLogger:
     if run_id:
         _reopen(uri, run_id)
     return MLFlowLogger(experiment_name=cfg.tracking.experiment, run_name="sft", tracking_uri=uri,
-                        tags={"stage": "sft", **process_tags()}, artifact_location=(REPO_ROOT / "mlartifacts").as_uri(),
+                        tags={"stage": "sft", **process_tags()}, artifact_location=artifact_location(uri),
                         run_id=run_id)
 
 
