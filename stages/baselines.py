@@ -15,7 +15,7 @@ from data_prep.shards import read_manifest, read_samples
 from pipeline.config import Config
 from pipeline.evaluation.baselines import BASELINE_LABELS, evaluate_baselines, markdown_table
 from pipeline.io import atomic_write_bytes, atomic_write_json
-from pipeline.tracking import start_run
+from pipeline.tracking import open_store, start_run
 from stages.common import exit_on, parse_args
 
 
@@ -46,6 +46,7 @@ def run(cfg: Config) -> dict:
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
     with exit_on():
+        open_store(cfg)  # the MLflow store answers, before any work
         run(cfg)
 
 

@@ -19,6 +19,7 @@ from data_prep import shards
 from pipeline.config import Config, flat_params
 from pipeline.devices import resolve_device
 from pipeline.evaluation.report import Report, first_samples, run_report
+from pipeline.tracking import open_store
 from stages.common import exit_on, parse_args, refuse_settings_the_checkpoint_decides
 
 
@@ -44,6 +45,7 @@ def main(argv: list[str] | None = None) -> None:
     from pipeline.model.checkpoint import load_planner
 
     with exit_on():
+        open_store(cfg)  # the MLflow store answers, before any work
         device = resolve_device(cfg.eval.device, "eval.device")
         samples = first_samples(lambda: shards.read_samples(cfg.data.out, "test"), cfg.eval.stride)
         available = -(-shards.read_manifest(cfg.data.out)["splits"]["test"]["samples"] // cfg.eval.stride)

@@ -19,6 +19,7 @@ from pathlib import Path
 from data_prep import shards
 from pipeline.config import Config
 from pipeline.errors import DataError
+from pipeline.tracking import open_store
 from stages.common import exit_on, parse_args, refuse_settings_the_checkpoint_decides
 
 PARITY_FILE = "parity.json"
@@ -43,6 +44,7 @@ def main(argv: list[str] | None = None) -> None:
     from pipeline.model.inputs import inputs_from_samples
 
     with exit_on():
+        open_store(cfg)  # the MLflow store answers, before any work
         samples = list(itertools.islice(shards.read_samples(cfg.data.out, "test"), cfg.export.check_scenes))
         if not samples:
             raise DataError(cfg.data.out, "splits.test", "test samples to check the export on, found none")

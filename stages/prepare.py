@@ -39,6 +39,7 @@ from data_prep.inputs import input_fingerprint
 from data_prep.skips import SkipReport
 from pipeline.config import Config, to_dict
 from pipeline.errors import ConfigError, DataError
+from pipeline.tracking import open_store
 from stages.common import exit_on, parse_args
 
 # `data` settings that only say where to write and how many processes to use: not in the manifest, so that they
@@ -183,6 +184,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = parse_args([a for a in args if a != "--force"])
     start = time.perf_counter()
     with exit_on():
+        open_store(cfg)  # the MLflow store answers, before any work
         manifest = prepare(cfg, force=force)
     seconds = time.perf_counter() - start
     splits = "; ".join(f"{s}: {manifest['splits'][s]['samples']} samples in {manifest['splits'][s]['shards']} shards"

@@ -19,6 +19,7 @@ from pipeline.devices import resolve_device
 from pipeline.model.checkpoint import trained_config
 from pipeline.rl.rollout import rollout_decode_config
 from pipeline.rl.train import train, trainer_threads
+from pipeline.tracking import open_store
 from stages.common import exit_on, parse_args, refuse_settings_the_checkpoint_decides
 
 
@@ -27,6 +28,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
     start = time.perf_counter()
     with exit_on():
+        open_store(cfg)  # the MLflow store answers, before any work
         resolve_device(cfg.rl.device, "rl.device")
         rollout_decode_config(cfg)
         if not cfg.rl.resume:

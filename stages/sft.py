@@ -10,6 +10,7 @@ data's content hash to MLflow.
 
 from __future__ import annotations
 
+from pipeline.tracking import open_store
 from pipeline.training.fit import train_sft
 from stages.common import exit_on, parse_args
 
@@ -17,6 +18,7 @@ from stages.common import exit_on, parse_args
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
     with exit_on():
+        open_store(cfg)  # the MLflow store answers, before any work
         result = train_sft(cfg)
     test = result.metrics["test"]
     shown = ", ".join(f"{k} {test[k]:.4g}" for k in ("total", "token_acc", "ade_m", "fde_m") if k in test)
