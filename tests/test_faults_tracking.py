@@ -306,3 +306,18 @@ def test_a_driver_stopped_by_a_signal_or_failing_leaves_no_ray_process_of_its_se
     finally:
         for pid in left:  # the machine stays clean when an assertion fails
             os.kill(pid, signal.SIGKILL)
+
+
+def test_a_process_forked_from_the_ray_driver_ends_on_sigterm_without_waiting_on_ray(local_ray):
+    """A process pool forked from the driver (prepare's, in the same process as an RL run's Ray) inherits the
+    driver's stop-signal handler but not its Ray connection: terminating the pool must not hang its workers."""
+    import multiprocessing
+    import signal
+    import time
+
+    child = multiprocessing.get_context("fork").Process(target=time.sleep, args=(60,))
+    child.start()
+    time.sleep(0.5)
+    child.terminate()
+    child.join(15)
+    assert child.exitcode == -signal.SIGTERM

@@ -62,13 +62,16 @@ def _shut_down_on_stop_signals(before: dict) -> None:
         if previous is signal.SIG_IGN:
             signal.signal(sig, signal.SIG_IGN)
         else:
-            signal.signal(sig, functools.partial(_shut_down_and_resignal, previous))
+            signal.signal(sig, functools.partial(_shut_down_and_resignal, previous, os.getpid()))
 
 
-def _shut_down_and_resignal(previous, signum: int, frame) -> None:
+def _shut_down_and_resignal(previous, driver: int, signum: int, frame) -> None:
     """Shut Ray down, then let the signal take the course it had before ray.init: SIGINT raises KeyboardInterrupt,
-    SIGTERM ends the process by the signal, so its exit status says so (Ray's own handler exits with status 1)."""
-    ray.shutdown()
+    SIGTERM ends the process by the signal, so its exit status says so (Ray's own handler exits with status 1).
+    A process forked from the driver (a process pool's worker) inherits the handler but not the Ray connection:
+    there the signal only takes its old course (ray.shutdown would wait on threads the fork did not copy)."""
+    if os.getpid() == driver:
+        ray.shutdown()
     signal.signal(signum, previous)
     if callable(previous):
         previous(signum, frame)
