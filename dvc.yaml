@@ -1,16 +1,27 @@
-# The SFT loss terms in one plot (the sft stage's own plot entry shows the total): pipeline.losses.LOSS_TERMS and
+# The SFT loss terms in one plot (each sft cell's own plot entry shows the total): pipeline.losses.LOSS_TERMS and
 # the total (tests/test_layers.py holds them equal); runs with a term switched off lack its column, and this plot
-# reports it missing.
+# reports it missing. The curve shown is the cell RL starts from, first seed.
 plots:
   - sft_loss_terms:
       x: step
       y:
-        ${train.out}/loss_curve.csv: [dlm, field, sap, route_aux, total]
+        ${grid.out}/sft/${grid.rl_from}-s${grid.seeds.0}/loss_curve.csv: [dlm, field, sap, route_aux, total]
+  - grid_draft_edit_sweep:
+      x: k_edit
+      y:
+        ${grid.report}/sweeps/draft_edit.csv: pdms
+  - grid_goals_sweep:
+      x: n_goals
+      y:
+        ${grid.report}/sweeps/goals.csv: pdms
 # Each stage's deps cover every file its command imports (tests/test_layers.py walks the imports and holds it),
 # so `dvc repro` never reuses a result of other code.
+#
+# The ablation grid (docs/grid.md): the sft, rl and evaluate_* stages are matrices over params.yaml's grid
+# section; a cell is `sft@<variant>-<seed>`, `rl@<credit>-<seed>`, `evaluate_sft@<variant>-<seed>`, ... and its
+# folder is the one pipeline.evaluation.grid names (tests/test_grid.py holds them equal). `evaluate` and
+# `export` take the final checkpoint (RL of grid.rl_from, the first credit form and seed); `report` aggregates.
 stages:
-  # The fingerprint of data.root's files (stages/inputs.py): it runs on every repro, and prepare, which depends on
-  # its output, reruns only when the input files change (data.root is '' for highway-env, so it cannot be a dep).
   inputs:
     cmd: python -m stages.inputs
     always_changed: true
@@ -43,6 +54,7 @@ stages:
       - pipeline/errors.py
       - pipeline/io.py
       - pipeline/scene.py
+      - pipeline/provenance.py
       - pipeline/tracking.py
       - pipeline/model/__init__.py
       - pipeline/model/spec.py
@@ -65,6 +77,7 @@ stages:
       - pipeline/errors.py
       - pipeline/io.py
       - pipeline/scene.py
+      - pipeline/provenance.py
       - pipeline/tracking.py
       - pipeline/evaluation/__init__.py
       - pipeline/evaluation/baselines.py
@@ -83,10 +96,113 @@ stages:
     outs:
       - ${baselines.out}/table.md:
           cache: false
-  evaluate:
-    cmd: python -m stages.evaluate
+  sft:
+    matrix:
+      variant: ${grid.variants}
+      seed: ${grid.seeds}
+    cmd: >-
+      python -m stages.sft configs/grid/${item.variant}.yaml train.seed=${item.seed}
+      train.out=${grid.out}/sft/${item.variant}-s${item.seed}
+      tracking.tags.variant=${item.variant} tracking.tags.seed=${item.seed}
     deps:
-      - ${eval.checkpoint}
+      - ${data.out}
+      - configs/grid/${item.variant}.yaml
+      - data_prep/__init__.py
+      - data_prep/shards.py
+      - data_prep/stream.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/provenance.py
+      - pipeline/tracking.py
+      - pipeline/losses.py
+      - pipeline/targets.py
+      - pipeline/tokens.py
+      - pipeline/model
+      - pipeline/training
+      - stages/__init__.py
+      - stages/common.py
+      - stages/sft.py
+    params:
+      - model
+      - tokens
+      - loss
+      - train
+    outs:
+      - ${grid.out}/sft/${item.variant}-s${item.seed}/last.ckpt
+      - ${grid.out}/sft/${item.variant}-s${item.seed}/checkpoints
+    metrics:
+      - ${grid.out}/sft/${item.variant}-s${item.seed}/metrics.json:
+          cache: false
+    plots:
+      - ${grid.out}/sft/${item.variant}-s${item.seed}/loss_curve.csv:
+          cache: false
+          x: step
+          y: total
+  rl:
+    matrix:
+      credit: ${grid.credits}
+      seed: ${grid.seeds}
+    cmd: >-
+      python -m stages.rl configs/grid/credit_${item.credit}.yaml rl.seed=${item.seed}
+      rl.checkpoint=${grid.out}/sft/${grid.rl_from}-s${item.seed}/last.ckpt
+      rl.out=${grid.out}/rl/${item.credit}-s${item.seed}
+      tracking.tags.credit=${item.credit} tracking.tags.seed=${item.seed}
+    deps:
+      - ${grid.out}/sft/${grid.rl_from}-s${item.seed}/last.ckpt
+      - ${data.out}
+      - configs/grid/credit_${item.credit}.yaml
+      - data_prep/__init__.py
+      - data_prep/shards.py
+      - data_prep/stream.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/provenance.py
+      - pipeline/tracking.py
+      - pipeline/devices.py
+      - pipeline/tokens.py
+      - pipeline/decode
+      - pipeline/evaluation
+      - pipeline/model
+      - pipeline/pdms
+      - pipeline/ray_runtime.py
+      - pipeline/rl
+      - pipeline/training/__init__.py
+      - pipeline/training/checkpoint.py
+      - stages/__init__.py
+      - stages/common.py
+      - stages/rl.py
+    params:
+      - rl
+      - decode
+      - pdms
+      - eval.best_of
+      - eval.batch_size
+    outs:
+      - ${grid.out}/rl/${item.credit}-s${item.seed}/last.ckpt
+    metrics:
+      - ${grid.out}/rl/${item.credit}-s${item.seed}/metrics.json:
+          cache: false
+    plots:
+      - ${grid.out}/rl/${item.credit}-s${item.seed}/steps.csv:
+          cache: false
+          x: step
+          y: reward_mean
+  evaluate_sft:
+    matrix:
+      variant: ${grid.variants}
+      seed: ${grid.seeds}
+    cmd: >-
+      python -m stages.evaluate eval.checkpoint=${grid.out}/sft/${item.variant}-s${item.seed}/last.ckpt eval.out=${grid.out}/evaluate/sft-${item.variant}-s${item.seed}
+      eval.label=SFT-${item.variant} eval.sweep=none eval.figures=0
+      tracking.tags.variant=${item.variant} tracking.tags.seed=${item.seed}
+    deps:
+      - ${grid.out}/sft/${item.variant}-s${item.seed}/last.ckpt
       - ${data.out}
       - data_prep/__init__.py
       - data_prep/shards.py
@@ -95,6 +211,83 @@ stages:
       - pipeline/errors.py
       - pipeline/io.py
       - pipeline/scene.py
+      - pipeline/provenance.py
+      - pipeline/tracking.py
+      - pipeline/devices.py
+      - pipeline/tokens.py
+      - pipeline/decode
+      - pipeline/evaluation
+      - pipeline/model
+      - pipeline/pdms
+      - stages/__init__.py
+      - stages/common.py
+      - stages/evaluate.py
+    params:
+      - decode
+      - eval
+      - pdms
+    metrics:
+      - ${grid.out}/evaluate/sft-${item.variant}-s${item.seed}/metrics.json:
+          cache: false
+    outs:
+      - ${grid.out}/evaluate/sft-${item.variant}-s${item.seed}/table.md:
+          cache: false
+      - ${grid.out}/evaluate/sft-${item.variant}-s${item.seed}/scenes.csv:
+          cache: false
+  evaluate_rl:
+    matrix:
+      credit: ${grid.credits}
+      seed: ${grid.seeds}
+    cmd: >-
+      python -m stages.evaluate eval.checkpoint=${grid.out}/rl/${item.credit}-s${item.seed}/last.ckpt eval.out=${grid.out}/evaluate/rl-${item.credit}-s${item.seed}
+      eval.label=RL-${item.credit} eval.sweep=none eval.figures=0
+      tracking.tags.credit=${item.credit} tracking.tags.seed=${item.seed}
+    deps:
+      - ${grid.out}/rl/${item.credit}-s${item.seed}/last.ckpt
+      - ${data.out}
+      - data_prep/__init__.py
+      - data_prep/shards.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/provenance.py
+      - pipeline/tracking.py
+      - pipeline/devices.py
+      - pipeline/tokens.py
+      - pipeline/decode
+      - pipeline/evaluation
+      - pipeline/model
+      - pipeline/pdms
+      - stages/__init__.py
+      - stages/common.py
+      - stages/evaluate.py
+    params:
+      - decode
+      - eval
+      - pdms
+    metrics:
+      - ${grid.out}/evaluate/rl-${item.credit}-s${item.seed}/metrics.json:
+          cache: false
+    outs:
+      - ${grid.out}/evaluate/rl-${item.credit}-s${item.seed}/table.md:
+          cache: false
+      - ${grid.out}/evaluate/rl-${item.credit}-s${item.seed}/scenes.csv:
+          cache: false
+  evaluate:
+    cmd: python -m stages.evaluate eval.checkpoint=${grid.out}/rl/${grid.credits.0}-s${grid.seeds.0}/last.ckpt eval.label=RL
+    deps:
+      - ${grid.out}/rl/${grid.credits.0}-s${grid.seeds.0}/last.ckpt
+      - ${data.out}
+      - data_prep/__init__.py
+      - data_prep/shards.py
+      - pipeline/__init__.py
+      - pipeline/config.py
+      - pipeline/errors.py
+      - pipeline/io.py
+      - pipeline/scene.py
+      - pipeline/provenance.py
       - pipeline/tracking.py
       - pipeline/devices.py
       - pipeline/tokens.py
@@ -133,9 +326,9 @@ stages:
       - ${eval.out}/sweeps/goals.png:
           cache: false
   export:
-    cmd: python -m stages.export
+    cmd: python -m stages.export export.checkpoint=${grid.out}/rl/${grid.credits.0}-s${grid.seeds.0}/last.ckpt
     deps:
-      - ${export.checkpoint}
+      - ${grid.out}/rl/${grid.credits.0}-s${grid.seeds.0}/last.ckpt
       - ${data.out}
       - data_prep/__init__.py
       - data_prep/shards.py
@@ -144,6 +337,7 @@ stages:
       - pipeline/errors.py
       - pipeline/io.py
       - pipeline/scene.py
+      - pipeline/provenance.py
       - pipeline/tracking.py
       - pipeline/tokens.py
       - pipeline/decode
@@ -161,82 +355,42 @@ stages:
     metrics:
       - ${export.out}/parity.json:
           cache: false
-  rl:
-    cmd: python -m stages.rl
+  report:
+    cmd: python -m stages.report
     deps:
-      - ${rl.checkpoint}
+      - ${grid.out}/evaluate
+      - ${eval.out}/sweeps/draft_edit.csv
+      - ${eval.out}/sweeps/goals.csv
       - ${data.out}
       - data_prep/__init__.py
       - data_prep/shards.py
-      - data_prep/stream.py
-      - pipeline/__init__.py
-      - pipeline/config.py
-      - pipeline/errors.py
-      - pipeline/io.py
-      - pipeline/scene.py
-      - pipeline/tracking.py
-      - pipeline/devices.py
-      - pipeline/tokens.py
-      - pipeline/decode
-      - pipeline/evaluation
-      - pipeline/model
-      - pipeline/pdms
-      - pipeline/rl
-      - pipeline/training/__init__.py
-      - pipeline/training/checkpoint.py
+      - pipeline
       - stages/__init__.py
       - stages/common.py
-      - stages/rl.py
+      - stages/report.py
     params:
-      - rl
-      - decode
-      - pdms
-      - eval.best_of
-      - eval.batch_size
-    outs:
-      - ${rl.out}/last.ckpt
+      - grid
+      - eval.bootstrap_resamples
+      - eval.seed
     metrics:
-      - ${rl.out}/metrics.json:
+      - ${grid.report}/metrics.json:
           cache: false
-    plots:
-      - ${rl.out}/steps.csv:
-          cache: false
-          x: step
-          y: reward_mean
-  sft:
-    cmd: python -m stages.sft
-    deps:
-      - ${data.out}
-      - data_prep/__init__.py
-      - data_prep/shards.py
-      - data_prep/stream.py
-      - pipeline/__init__.py
-      - pipeline/config.py
-      - pipeline/errors.py
-      - pipeline/io.py
-      - pipeline/scene.py
-      - pipeline/tracking.py
-      - pipeline/losses.py
-      - pipeline/targets.py
-      - pipeline/tokens.py
-      - pipeline/model
-      - pipeline/training
-      - stages/__init__.py
-      - stages/common.py
-      - stages/sft.py
-    params:
-      - model
-      - tokens
-      - loss
-      - train
     outs:
-      - ${train.out}/last.ckpt
-      - ${train.out}/checkpoints
-    metrics:
-      - ${train.out}/metrics.json:
+      - ${grid.report}/report.md:
           cache: false
-    plots:
-      - ${train.out}/loss_curve.csv:
+      - ${grid.report}/table3_components.md:
           cache: false
-          x: step
-          y: total
+      - ${grid.report}/table3_components.csv:
+          cache: false
+      - ${grid.report}/table1_autoedit.md:
+          cache: false
+      - ${grid.report}/table1_autoedit.csv:
+          cache: false
+      - ${grid.report}/credit_ablation.md:
+          cache: false
+      - ${grid.report}/credit_ablation.csv:
+          cache: false
+      - ${grid.report}/sweeps:
+          cache: false
+      - ${grid.report}/figures:
+          cache: false

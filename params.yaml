@@ -89,7 +89,7 @@ loss:
   field_margin: 0.0
   lambda_route_aux: 0.1
 train:
-  max_steps: 300
+  max_steps: 120
   batch_size: 16
   lr: 0.001
   weight_decay: 0.01
@@ -161,7 +161,7 @@ rl:
   baseline: goal
   temperature: 1.0
   inner_steps: 2
-  steps: 30
+  steps: 20
   scenes_per_step: 8
   lr: 3.0e-05
   weight_decay: 0.0
@@ -188,8 +188,25 @@ export:
   out: outputs/export
   check_scenes: 8
   n_goals: 6
+grid:
+  name: default
+  variants:
+  - dlm
+  - dacf
+  - sap
+  credits:
+  - composed
+  - draft
+  seeds:
+  - 0
+  rl_from: sap
+  out: outputs/grid
+  report: outputs/report
+  cpus: 1.0
+  gpus: 0.0
 tracking:
   tracking_uri: ''
   experiment: reflectdrive2
   required: true
   timeout_s: 5
+  tags: {}

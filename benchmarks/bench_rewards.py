@@ -27,7 +27,7 @@ from pipeline.config import load_config
 from pipeline.io import atomic_write_json
 from pipeline.pdms import Scorer
 from pipeline.pdms.synthetic import busy_road
-from pipeline.rl.ray_runtime import connect, isolated_ray_env
+from pipeline.ray_runtime import connect, isolated_ray_env
 from pipeline.rl.rewards import RewardPool
 
 REPO = Path(__file__).resolve().parent.parent
@@ -100,7 +100,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="rd2ray") as ray_root:
         os.environ.update(isolated_ray_env(ray_root))
         os.environ.pop("RAY_ADDRESS", None)
-        connect(cfg.rl)
+        connect(cfg.rl.ray_address)
         try:
             figures, worker_cpus = measure(cfg, args.overrides, warmup, steps, group)
         finally:

@@ -32,7 +32,7 @@ from pipeline.devices import resolve_device
 from pipeline.io import atomic_write_json
 from pipeline.model.checkpoint import load_planner
 from pipeline.pdms import Scorer
-from pipeline.rl.ray_runtime import connect, isolated_ray_env
+from pipeline.ray_runtime import connect, isolated_ray_env
 from pipeline.rl.rewards import RewardPool
 from pipeline.rl.train import rl_step, step_generator, train_scenes, trainer_threads
 
@@ -96,7 +96,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="rd2ray") as ray_root:
         os.environ.update(isolated_ray_env(ray_root))
         os.environ.pop("RAY_ADDRESS", None)
-        connect(cfg.rl)
+        connect(cfg.rl.ray_address)
         cpus = min(1.0, ray.cluster_resources()["CPU"] / 3)  # three actors side by side: 1 + 2 workers
         pools = {}
         try:

@@ -11,7 +11,7 @@ same positions (within MATCH_M) at one constant step offset while it travels at 
 standing vehicle matches any offset and proves nothing, and NGSIM reuses vehicle ids across its recording
 periods, but not their paths. Overlapping files are chained into one window (connected components); each file
 gets its clock offset on the window's clock (file step k = window step offset + k, the earliest file at 0).
-docs/data.md lists the windows this finds in the NGSIM folder.
+docs/data.md names examples of the windows this finds in the NGSIM folder.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ Ego geometry (EGO_PARAMS): highway-env moves a vehicle's box centre with the sli
 LENGTH / 2 before and behind it, so the one point of the box that never slips is the rear one: rear axle =
 centre - LENGTH / 2, wheel base = LENGTH, and the rear-axle path follows the heading, as the replaying nuPlan
 bicycle requires. Of the geometries tried on the test episodes, this pair keeps the replayed footprint closest to
-the recorded one, and the wheel base hardly matters (the figures: docs/data.md). What error remains is NAVSIM's
+the recorded one, and the wheel base hardly matters (docs/data.md). What error remains is NAVSIM's
 tracker's: it starts from zero steering and drifts outwards on tight arcs.
 """
 

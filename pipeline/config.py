@@ -247,7 +247,7 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    max_steps: int = 300  # optimizer steps (the default data/shards run takes a few minutes on a 2-core CPU)
+    max_steps: int = 120  # optimizer steps: the default pipeline's smoke grid trains three variants on a 2-core CPU
     batch_size: int = 16  # samples per step and per device
     lr: float = 1.0e-3  # AdamW peak learning rate
     weight_decay: float = 0.01  # on weight matrices and embeddings, not on biases and norms
@@ -389,7 +389,7 @@ class RLConfig:
     baseline: Baseline = Baseline.goal
     temperature: float = 1.0  # of the rollout policy (goals, drafting, AutoEdit); ratios and the KL are under it
     inner_steps: int = 2  # optimisation epochs over each batch of rollouts (the first one at ratio 1)
-    steps: int = 30  # RL steps: rollouts of scenes_per_step train scenes, then inner_steps updates
+    steps: int = 20  # RL steps: rollouts of scenes_per_step train scenes, then inner_steps updates
     scenes_per_step: int = 8
     lr: float = 3.0e-5  # AdamW, constant
     weight_decay: float = 0.0
@@ -437,12 +437,49 @@ class ExportConfig:
             _require(getattr(self, key) >= 1, f"export.{key}", ">= 1", getattr(self, key))
 
 
+GRID_RECIPES = DEFAULT_PARAMS.parent / "configs" / "grid"  # a grid factor's level is a recipe file here
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """The ablation grid dvc.yaml's matrix stages run (docs/grid.md): SFT of every training variant with every
+    seed, RL of the `rl_from` variant with every credit form, each checkpoint evaluated on the test split, and the
+    report. A variant is the recipe configs/grid/<name>.yaml, a credit form configs/grid/credit_<name>.yaml."""
+
+    name: str = "default"  # the grid's name in docs/results.md (one section per name)
+    variants: list[str] = field(default_factory=lambda: ["dlm", "dacf", "sap"])  # Table 3's rows, in order
+    credits: list[str] = field(default_factory=lambda: ["composed", "draft"])  # the first is the reference
+    seeds: list[int] = field(default_factory=lambda: [0])  # the first one's final checkpoint is evaluated in full
+    rl_from: str = "sap"  # the SFT variant RL tunes
+    out: str = "outputs/grid"  # sft/<variant>-s<seed>, rl/<credit>-s<seed>, evaluate/<cell>
+    report: str = "outputs/report"  # the aggregated tables and figures (stage `report`)
+    cpus: float = 1.0  # Ray CPUs each stage's task reserves under `python -m stages.grid` (rl: plus its rewards')
+    gpus: float = 0.0  # Ray GPUs each stage's task reserves
+
+    def __post_init__(self) -> None:
+        for key, names, recipe in (("grid.variants", self.variants, "{}.yaml"),
+                                   ("grid.credits", self.credits, "credit_{}.yaml")):
+            _require(len(names) > 0 and len(set(names)) == len(names), key, "distinct names, at least one",
+                     list(names))
+            for name in names:
+                _require((GRID_RECIPES / recipe.format(name)).is_file(), key,
+                         f"names of recipes in {GRID_RECIPES} (no {recipe.format(name)})", name)
+        _require(len(self.seeds) > 0 and len(set(self.seeds)) == len(self.seeds), "grid.seeds",
+                 "distinct seeds, at least one", list(self.seeds))
+        _require(self.name.replace("_", "").replace("-", "").isalnum(), "grid.name", "letters, digits, - and _",
+                 self.name)
+        _require(self.cpus > 0 and self.gpus >= 0, "grid.cpus/gpus", "cpus > 0 and gpus >= 0", [self.cpus, self.gpus])
+        _require(self.rl_from in self.variants, "grid.rl_from", f"one of grid.variants {list(self.variants)}",
+                 self.rl_from)
+
+
 @dataclass(frozen=True)
 class TrackingConfig:
     tracking_uri: str = ""  # empty: MLFLOW_TRACKING_URI or sqlite:///mlruns.db in the repo
     experiment: str = "reflectdrive2"
     required: bool = True  # false: a store that does not answer is replaced by sqlite:///mlruns.db, with a warning
     timeout_s: int = 5  # the store must answer its first request within this, on one try (MLflow's retries off)
+    tags: dict[str, str] = field(default_factory=dict)  # set on the stage's run (the grid's cells: their factors)
 
     def __post_init__(self) -> None:
         _require(self.timeout_s >= 1, "tracking.timeout_s", ">= 1", self.timeout_s)
@@ -461,6 +498,7 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
     rl: RLConfig = field(default_factory=RLConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
     def __post_init__(self) -> None:
@@ -530,6 +568,17 @@ def load_config(args: list[str] | None = None, path: str | Path | None = DEFAULT
         else:
             raise ConfigError(f"argument '{item}': expected key=value or a recipe file (.yaml)")
     return _build(merged)
+
+
+def params_with(recipes: list[str], path: str | Path = DEFAULT_PARAMS) -> str:
+    """params.yaml's text with `recipes` (files or key=value) merged in, after checking the result loads: what
+    `dvc exp run -S` does to params.yaml, for a whole recipe at once."""
+    load_config(recipes, path)  # every error names its key and where it came from
+    merged = _load_yaml(Path(path), "params") if Path(path).exists() else OmegaConf.create()
+    for item in recipes:
+        other = OmegaConf.from_dotlist([item]) if "=" in item else _load_yaml(Path(item), "recipe")
+        merged = OmegaConf.merge(merged, other)
+    return OmegaConf.to_yaml(merged)
 
 
 def to_dict(cfg: Any) -> dict:

@@ -7,6 +7,14 @@
 - Runs carry their host and process id as tags (`process_tags`). A run of the experiment left RUNNING by a process
   of this host that is gone (kill -9, an OOM kill) is set to KILLED.
 - A sqlite store is opened under a file lock: two processes creating its tables at once break its migration.
+- The experiment is tagged as model development (MLflow's UI otherwise opens it on its GenAI pages).
+
+A stage that DVC runs (DVC sets DVC_STAGE) logs its run as a child of the pipeline's parent run: one per code
+state and params.yaml (`pipeline_identity`), found or created by the first stage of a `dvc repro` and shared by
+every later one, tagged with the commit, the params' hash and the command; the `report` stage adds the grid's
+tables to it and ends it. Each run is tagged with its stage, its DVC stage name (the grid cell) and
+tracking.tags (the cell's factors). Metric names follow one scheme everywhere (`metric_names`):
+`test/<planner>/<submetric>`, `train/<term>`, `rl/<quantity>`, `data/<quantity>`, `export/<quantity>`.
 """
 
 from __future__ import annotations
@@ -17,15 +25,20 @@ import hashlib
 import logging
 import os
 import socket
+import subprocess
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.config import Config, TrackingConfig, flat_params
 from pipeline.errors import ConfigError
+from pipeline.provenance import git
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 HOST_TAG, PID_TAG = "process.host", "process.pid"
+PIPELINE_TAG, CELL_TAG, PARENT_TAG = "pipeline.id", "cell", "mlflow.parentRunId"
+STAGE_ENV = "DVC_STAGE"  # DVC sets it for each stage command it runs (stage@item for a matrix cell)
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 
 log = logging.getLogger(__name__)
 
@@ -79,11 +92,78 @@ def start_run(cfg: Config, stage: str, tags: dict | None = None) -> Iterator[obj
 
     mlflow.set_tracking_uri(uri)
     mlflow.set_experiment(cfg.tracking.experiment)
-    with mlflow.start_run(run_name=stage, tags={"stage": stage, **process_tags(), **(tags or {})}) as run:
+    with mlflow.start_run(run_name=run_name(stage), tags={**run_tags(cfg, uri, stage), **(tags or {})}) as run:
         params = flat_params(cfg)
         for i in range(0, len(params), 100):  # MLflow takes at most 100 params per batch
             mlflow.log_params(dict(list(params.items())[i : i + 100]))
         yield run
+
+
+def run_name(stage: str) -> str:
+    """A run's name: its DVC stage (the grid cell, `sft@dlm-0`) when DVC runs it, else the stage's."""
+    return os.environ.get(STAGE_ENV) or stage
+
+
+def run_tags(cfg: Config, uri: str, stage: str) -> dict[str, str]:
+    """A stage's run tags: stage, process, tracking.tags, and under DVC its cell and pipeline parent."""
+    tags = {"stage": stage, **process_tags(), **{str(k): str(v) for k, v in cfg.tracking.tags.items()}}
+    cell = os.environ.get(STAGE_ENV)
+    if cell:
+        identity = pipeline_identity()
+        tags.update({CELL_TAG: cell, PIPELINE_TAG: identity[PIPELINE_TAG],
+                     PARENT_TAG: pipeline_parent(uri, cfg.tracking.experiment, identity)})
+    return tags
+
+
+def metric_names(values: dict, prefix: str) -> dict[str, float]:
+    """Nested results (method -> metric -> value, counts, intervals) as MLflow metrics named
+    `prefix/a/b/...`; values that are not numbers (a data hash, a path) are left out."""
+    out: dict[str, float] = {}
+    for key, value in values.items():
+        name = f"{prefix}/{key}"
+        if isinstance(value, dict):
+            out.update(metric_names(value, name))
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[name] = float(value)
+    return out
+
+
+def pipeline_identity() -> dict[str, str]:
+    """What makes one pipeline invocation: the commit, a hash of the uncommitted changes to tracked files, the
+    params.yaml content and the DVC experiment's name, if any; `pipeline.id` is a hash of all of them."""
+    try:
+        # dvc.lock changes as the pipeline's stages finish: not part of what the pipeline runs
+        commit, diff = git("rev-parse", "HEAD").strip(), git("diff", "HEAD", "--binary", "--", ".",
+                                                               ":(exclude)dvc.lock")
+    except (OSError, subprocess.SubprocessError):
+        commit, diff = "unknown (not a git checkout)", ""
+    params = (REPO_ROOT / "params.yaml").read_bytes() if (REPO_ROOT / "params.yaml").is_file() else b""
+    experiment = os.environ.get("DVC_EXP_NAME", "")
+    parts = {"pipeline.commit": commit, "pipeline.uncommitted": hashlib.sha256(diff.encode()).hexdigest()[:16]
+             if diff else "none", "pipeline.params_sha": hashlib.sha256(params).hexdigest()[:16],
+             "pipeline.dvc_experiment": experiment or "none"}
+    parts[PIPELINE_TAG] = hashlib.sha256(repr(sorted(parts.items())).encode()).hexdigest()[:16]
+    return parts
+
+
+def pipeline_parent(uri: str, experiment: str, identity: dict[str, str]) -> str:
+    """The id of the pipeline's parent run in `experiment`: found by its pipeline.id tag, or created (RUNNING,
+    until the report stage ends it) with the identity as tags and params.yaml as an artifact."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    experiment_id = client.get_experiment_by_name(experiment).experiment_id
+    query = f"tags.`{PIPELINE_TAG}` = '{identity[PIPELINE_TAG]}' and tags.stage = 'pipeline'"
+    with _file_lock(f"{uri}|{experiment}|{identity[PIPELINE_TAG]}"):  # cells starting at once make one parent
+        found = client.search_runs([experiment_id], query, max_results=1)
+        if found:
+            return found[0].info.run_id
+        command = "dvc exp run" if identity["pipeline.dvc_experiment"] != "none" else "dvc repro"
+        run = client.create_run(experiment_id, run_name=f"pipeline {identity['pipeline.commit'][:8]}",
+                                tags={**identity, "stage": "pipeline", "pipeline.command": command})
+        if (REPO_ROOT / "params.yaml").is_file():
+            client.log_artifact(run.info.run_id, str(REPO_ROOT / "params.yaml"))
+        return run.info.run_id
 
 
 def _configured(cfg: Config) -> tuple[str, str]:
@@ -104,9 +184,13 @@ def _open(uri: str, label: str, t: TrackingConfig) -> str:
         with _sqlite_lock(uri), _one_try(t.timeout_s):
             client = MlflowClient(uri)  # a sqlite store creates or migrates its tables here
             found = client.get_experiment_by_name(t.experiment)
-            if found is not None:
-                return found.experiment_id
-            return client.create_experiment(t.experiment, artifact_location=artifact_location(uri))
+            if found is None:
+                return client.create_experiment(t.experiment, artifact_location=artifact_location(uri),
+                                                tags=EXPERIMENT_KIND)
+            for key, value in EXPERIMENT_KIND.items():
+                if found.tags.get(key) != value:  # an experiment made before the tag
+                    client.set_experiment_tag(found.experiment_id, key, value)
+            return found.experiment_id
     except Exception as err:  # refused, timed out, an HTTP error, an unreadable file: all are "cannot log here"
         raise ConfigError(f"{label}: the MLflow store does not answer ({_root_cause(err)}; one try within "
                           f"tracking.timeout_s={t.timeout_s})") from None
@@ -129,16 +213,24 @@ def _one_try(timeout_s: int) -> Iterator[None]:
 
 
 @contextlib.contextmanager
+def _file_lock(name: str) -> Iterator[None]:
+    """An exclusive lock among this host's processes, one per `name`. Kept in the temp dir, so it leaves no file
+    in the repo."""
+    digest = hashlib.sha256(name.encode()).hexdigest()[:16]
+    with open(Path(tempfile.gettempdir()) / f"reflectdrive2-mlflow-{digest}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+@contextlib.contextmanager
 def _sqlite_lock(uri: str) -> Iterator[None]:
     """An exclusive lock per sqlite file, held while the store is first opened (tables created or migrated, the
-    experiment created). Kept in the temp dir, not beside the database, so it leaves no file in the repo."""
+    experiment created)."""
     database = _sqlite_file(uri)
     if not database:  # not sqlite, or an in-memory database: nothing shared to guard
         yield
         return
-    digest = hashlib.sha256(os.path.realpath(database).encode()).hexdigest()[:16]
-    with open(Path(tempfile.gettempdir()) / f"reflectdrive2-mlflow-{digest}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with _file_lock(os.path.realpath(database)):
         yield
 
 

@@ -15,7 +15,7 @@ from data_prep.shards import read_manifest, read_samples
 from pipeline.config import Config
 from pipeline.evaluation.baselines import BASELINE_LABELS, evaluate_baselines, markdown_table
 from pipeline.io import atomic_write_bytes, atomic_write_json
-from pipeline.tracking import open_store, start_run
+from pipeline.tracking import metric_names, open_store, start_run
 from stages.common import exit_on, parse_args
 
 
@@ -36,8 +36,7 @@ def run(cfg: Config) -> dict:
     with start_run(cfg, "baselines", tags={"data_hash": str(summary["data_hash"])}):
         import mlflow
 
-        mlflow.log_metrics({f"{method}.{m}": v for method in BASELINE_LABELS for m, v in summary[method].items()})
-        mlflow.log_metric("samples", summary["samples"])
+        mlflow.log_metrics(metric_names(summary, "test"))
         mlflow.log_text(table, "baselines_table.md")
     print(table)
     return summary

@@ -16,7 +16,7 @@ import time
 from tqdm import tqdm
 
 from data_prep import shards
-from pipeline.config import Config, flat_params
+from pipeline.config import Config
 from pipeline.devices import resolve_device
 from pipeline.evaluation.report import Report, first_samples, run_report
 from pipeline.tracking import open_store
@@ -26,15 +26,16 @@ from stages.common import exit_on, parse_args, refuse_settings_the_checkpoint_de
 def _log_run(cfg: Config, report: Report, seconds: float) -> None:
     import mlflow
 
-    from pipeline.tracking import start_run
+    from pipeline.tracking import metric_names, start_run
 
-    metrics = flat_params(report.summary)  # method.metric, lite_frames.method.metric, frames.lite, ...
+    # test/<method>/<metric>, test/lite_frames/<method>/<metric>, test/frames/lite, ...
+    metrics = metric_names({**report.summary, "seconds": seconds}, "test")
     with start_run(cfg, "evaluate", tags={"checkpoint": cfg.eval.checkpoint, "data": cfg.data.out}):
-        mlflow.log_metrics({**metrics, "seconds": seconds})
+        mlflow.log_metrics(metrics)
         for name, rows in report.sweeps.items():
             series, step = ("s_draft", "k_edit") if name == "draft_edit" else ("nms_radius_m", "n_goals")
             for r in rows:
-                mlflow.log_metric(f"sweep_{name}.{series}_{r[series]:g}.pdms", r["pdms"], step=int(r[step]))
+                mlflow.log_metric(f"sweep/{name}/{series}_{r[series]:g}/pdms", r["pdms"], step=int(r[step]))
         for path in report.files:
             folder = path.parent.relative_to(cfg.eval.out).as_posix()
             mlflow.log_artifact(str(path), artifact_path=None if folder == "." else folder)

@@ -28,10 +28,10 @@ PARITY_FILE = "parity.json"
 def _log_run(cfg: Config, report: dict, files: list[Path]) -> None:
     import mlflow
 
-    from pipeline.tracking import start_run
+    from pipeline.tracking import metric_names, start_run
 
     with start_run(cfg, "export", tags={"checkpoint": cfg.export.checkpoint}):
-        mlflow.log_metrics({k: float(v) for k, v in report.items() if isinstance(v, (int, float))})
+        mlflow.log_metrics(metric_names(report, "export"))
         for path in files:
             mlflow.log_artifact(str(path), artifact_path="onnx")
 

@@ -166,15 +166,14 @@ def _require_every_split(cfg: Config, counts: dict[str, int], report: SkipReport
 def _log_run(cfg: Config, manifest: dict, seconds: float) -> None:
     import mlflow
 
-    from pipeline.tracking import start_run
+    from pipeline.tracking import metric_names, start_run
 
     samples = {s: v["samples"] for s, v in manifest["splits"].items()}
     total_bytes = sum(s["bytes"] for s in manifest["shards"])
     with start_run(cfg, "prepare", tags={"data.content_hash": manifest["content_hash"]}):
-        mlflow.log_metrics({**{f"samples_{s}": n for s, n in samples.items()},
-                            "skipped": sum(manifest["skipped"]["counts"].values()),
-                            "bytes_per_sample": total_bytes / max(1, sum(samples.values())),
-                            "seconds": seconds})
+        mlflow.log_metrics(metric_names({"samples": samples, "skipped": sum(manifest["skipped"]["counts"].values()),
+                                         "bytes_per_sample": total_bytes / max(1, sum(samples.values())),
+                                         "seconds": seconds}, "data"))
         mlflow.log_dict(manifest, "manifest.json")
 
 

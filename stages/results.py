@@ -1,45 +1,58 @@
-"""Not a DVC stage: render the README's headline results from the default pipeline's outputs.
+"""Not a DVC stage: render the results pages from the pipeline's outputs.
 
     python -m stages.results [recipe.yaml ...] [key=value ...]      (make results)
 
-Reads eval.out/table.md and metrics.json and data.out/manifest.json, and rewrites the part of README.md between
-its results markers (pipeline.evaluation.results); everything else on the page stays as it is.
+docs/results.md: the section of grid.name from grid.report/report.md, its figures copied to
+docs/results/<grid.name>/. README.md (for the default grid only): the final evaluation's eval.out/table.md with
+its provenance. Each page keeps everything outside its markers (pipeline.evaluation.results).
 """
 
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 from data_prep.shards import read_manifest
-from pipeline.evaluation.results import between_markers, headline
+from pipeline.evaluation.grid import final_checkpoint
+from pipeline.evaluation.results import RESULTS_PAGE_HEAD, between_markers, grid_section, headline, with_section
 from pipeline.io import atomic_write_bytes
+from pipeline.provenance import commit_description
 from stages.common import exit_on, parse_args
 
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"
+RESULTS = REPO / "docs" / "results.md"
+DEFAULT_GRID = "default"
 
 
-def _commit() -> str:
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=True).stdout
-
-    dirty = bool(git("status", "--porcelain", "--untracked-files=no").strip())
-    return git("rev-parse", "--short", "HEAD").strip() + (" with uncommitted changes" if dirty else "")
+def _grid_page(report: Path, name: str) -> str:
+    """docs/results.md with this grid's section rendered and its figures copied beside it."""
+    figures = RESULTS.parent / "results" / name
+    for png in sorted((report / "figures").glob("*.png")):
+        atomic_write_bytes(figures / png.name, png.read_bytes())
+    page = RESULTS.read_text() if RESULTS.is_file() else RESULTS_PAGE_HEAD
+    section = grid_section((report / "report.md").read_text(), name, f"results/{name}")
+    return with_section(page, section, name, str(RESULTS))
 
 
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_args(argv)
-    out = Path(cfg.eval.out)
-    with exit_on((FileNotFoundError, ValueError, subprocess.CalledProcessError), 2):
-        table = (out / "table.md").read_text()
-        samples = json.loads((out / "metrics.json").read_text())["samples"]
-        body = headline(table, samples, read_manifest(cfg.data.out)["content_hash"], cfg.eval.checkpoint, _commit())
-        page = between_markers(README.read_text(), body, str(README))
-    atomic_write_bytes(README, page.encode())
-    print(f"{README}: results from {out}", file=sys.stderr)
+    out, report = Path(cfg.eval.out), Path(cfg.grid.report)
+    with exit_on((FileNotFoundError, ValueError), 2):
+        results_page = _grid_page(report, cfg.grid.name)
+        readme = None
+        if cfg.grid.name == DEFAULT_GRID:
+            table = (out / "table.md").read_text()
+            samples = json.loads((out / "metrics.json").read_text())["samples"]
+            body = headline(table, samples, read_manifest(cfg.data.out)["content_hash"],
+                            str(final_checkpoint(cfg.grid)), commit_description())
+            readme = between_markers(README.read_text(), body, str(README))
+    atomic_write_bytes(RESULTS, results_page.encode())
+    print(f"{RESULTS}: grid {cfg.grid.name} from {report}", file=sys.stderr)
+    if readme is not None:
+        atomic_write_bytes(README, readme.encode())
+        print(f"{README}: results from {out}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -72,14 +72,14 @@ def local_ray():
     import ray
 
     from pipeline.config import load_config
-    from pipeline.rl.ray_runtime import connect, isolated_ray_env
+    from pipeline.ray_runtime import connect, isolated_ray_env
 
     root = Path(tempfile.mkdtemp(prefix="rd2-ray-", dir="/tmp"))
     with pytest.MonkeyPatch.context() as mp:
         for key, value in isolated_ray_env(root).items():
             mp.setenv(key, value)
         mp.delenv("RAY_ADDRESS", raising=False)
-        assert connect(load_config().rl)
+        assert connect(load_config().rl.ray_address)
         try:
             yield
         finally:

@@ -85,4 +85,4 @@ def test_stage_writes_metrics_table_and_mlflow_run(tmp_path):
 
     mlflow.set_tracking_uri(cfg.tracking.tracking_uri)
     runs = mlflow.search_runs(experiment_names=[cfg.tracking.experiment])
-    assert len(runs) == 1 and runs["metrics.constant_velocity.nc"][0] == pytest.approx(50.0)
+    assert len(runs) == 1 and runs["metrics.test/constant_velocity/nc"][0] == pytest.approx(50.0)

@@ -128,7 +128,7 @@ def test_stage_exports_a_checkpoint_checks_it_on_test_scenes_and_logs_to_mlflow(
     mlflow.set_tracking_uri(uri)
     runs = mlflow.search_runs(experiment_names=["reflectdrive2"])
     assert len(runs) == 1 and runs["tags.stage"][0] == "export"
-    assert runs["metrics.final_tokens_equal"][0] == 1.0
+    assert runs["metrics.export/final_tokens_equal"][0] == 1.0
     artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(runs["run_id"][0], "onnx")}
     assert artifacts == {"onnx/prompt.onnx", "onnx/actions.onnx", "onnx/parity.json"}
 

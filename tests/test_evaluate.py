@@ -182,8 +182,8 @@ def test_stage_evaluates_a_checkpoint_on_test_shards_and_logs_to_mlflow(tmp_path
     mlflow.set_tracking_uri(uri)
     runs = mlflow.search_runs(experiment_names=["reflectdrive2"])
     assert len(runs) == 1 and runs["tags.stage"][0] == "evaluate"
-    assert runs["metrics.autoedit.pdms"][0] == pytest.approx(metrics["autoedit"]["pdms"])
-    assert runs["metrics.human.pdms"][0] == pytest.approx(metrics["human"]["pdms"])
+    assert runs["metrics.test/autoedit/pdms"][0] == pytest.approx(metrics["autoedit"]["pdms"])
+    assert runs["metrics.test/human/pdms"][0] == pytest.approx(metrics["human"]["pdms"])
     artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(runs["run_id"][0])}
     assert {"metrics.json", "table.md", "figures", "sweeps"} <= artifacts
 

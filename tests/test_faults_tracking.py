@@ -20,7 +20,7 @@ import pytest
 
 from pipeline.config import load_config
 from pipeline.errors import ConfigError
-from pipeline.rl.ray_runtime import isolated_ray_env
+from pipeline.ray_runtime import isolated_ray_env
 from pipeline.tracking import HOST_TAG, PID_TAG, open_store, process_tags, start_run
 from pipeline.training.mlflow_run import sft_logger
 

@@ -18,19 +18,21 @@ from pipeline.losses import LOSS_TERMS, TOTAL
 REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("pipeline", "data_prep", "stages", "cluster")
 CORE = tuple(f"pipeline.{m}" for m in ("scene", "config", "errors", "io", "tokens", "devices", "model", "pdms",
-                                       "decode", "deploy", "losses", "targets"))
+                                       "decode", "deploy", "losses", "targets", "provenance"))
 # Who may import whom: a module's layer is its longest prefix here; it may import what its layer lists.
 ALLOWED = {
     "pipeline": ("pipeline",),  # the package's own __init__
     **{core: CORE for core in CORE},
     "data_prep": (*CORE, "data_prep"),
     "pipeline.tracking": (*CORE, "pipeline.tracking"),
+    "pipeline.ray_runtime": (*CORE, "pipeline.ray_runtime"),
+    "pipeline.orchestration": (*CORE, "pipeline.tracking", "pipeline.ray_runtime", "pipeline.orchestration"),
     "pipeline.evaluation": (*CORE, "pipeline.evaluation"),
     "pipeline.training": (*CORE, "data_prep", "pipeline.tracking", "pipeline.training"),
-    "pipeline.rl": (*CORE, "data_prep", "pipeline.tracking", "pipeline.evaluation", "pipeline.training",
-                    "pipeline.rl"),
-    "stages": (*CORE, "data_prep", "pipeline.tracking", "pipeline.evaluation", "pipeline.training", "pipeline.rl",
-               "stages"),
+    "pipeline.rl": (*CORE, "data_prep", "pipeline.tracking", "pipeline.ray_runtime", "pipeline.evaluation",
+                    "pipeline.training", "pipeline.rl"),
+    "stages": (*CORE, "data_prep", "pipeline.tracking", "pipeline.ray_runtime", "pipeline.evaluation",
+               "pipeline.training", "pipeline.rl", "pipeline.orchestration", "stages"),
     "cluster": (*CORE, "stages", "cluster"),
 }
 

@@ -23,7 +23,7 @@ import pytest
 import yaml
 
 import cluster.rl_entry as rl_entry
-from pipeline.rl.ray_runtime import isolated_ray_env
+from pipeline.ray_runtime import isolated_ray_env
 
 REPO = Path(__file__).resolve().parent.parent
 RAY = Path(sys.executable).parent / "ray"

@@ -1,5 +1,6 @@
-"""The README's headline results are rendered from the evaluation's files between two markers, the rest of the
-page untouched, the same page again on a second run."""
+"""The results pages are rendered from the pipeline's files between markers, the rest of each page untouched, the
+same pages again on a second run: the README's headline (the final evaluation) and docs/results.md's section per
+grid (its report, figures copied beside the page)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import json
 
 import pytest
 
-from pipeline.evaluation.results import BEGIN, END, between_markers
+from pipeline.evaluation.results import BEGIN, END, between_markers, markers, with_section
 from stages import results
 from tests.factories import training_samples, write_shards
 
@@ -22,22 +23,46 @@ def test_the_body_goes_between_the_markers_and_nothing_else_changes():
             between_markers(bad, "x")
 
 
-def test_the_stage_renders_the_evaluation_table_with_its_provenance(tmp_path, monkeypatch):
+def test_a_grid_section_is_appended_once_then_replaced_in_place():
+    begin, end = markers("ngsim")
+    page = with_section("# Results\n", "first", "ngsim", "results.md")
+    assert page == f"# Results\n\n{begin}\nfirst\n{end}\n"
+    page = with_section(page + "\ntail\n", "second", "ngsim", "results.md")
+    assert page == f"# Results\n\n{begin}\nsecond\n{end}\n\ntail\n"
+    assert with_section(page, "other", "default", "results.md").count("<!-- results:default:begin -->") == 1
+
+
+def test_the_stage_renders_the_headline_and_the_grid_section_with_their_provenance(tmp_path, monkeypatch):
     data = write_shards(tmp_path / "shards", training_samples())
-    out = tmp_path / "evaluate"
+    out, report = tmp_path / "evaluate", tmp_path / "report"
     out.mkdir()
-    (out / "table.md").write_text("| Method | PDMS |\n|---|---:|\n| SFT draft | 59.6 |\n")
+    (report / "figures").mkdir(parents=True)
+    (out / "table.md").write_text("| Method | PDMS |\n|---|---:|\n| RL draft | 59.6 |\n")
     (out / "metrics.json").write_text(json.dumps({"samples": 211}))
-    readme = tmp_path / "README.md"
+    (report / "report.md").write_text("# Ablation grid\n\nCode `abc`.\n\n## Table 3\n\n| a |\n\n"
+                                      "![Table 3](figures/table3_components.png)\n")
+    (report / "figures" / "table3_components.png").write_bytes(b"png bytes")
+    readme, page = tmp_path / "README.md", tmp_path / "docs" / "results.md"
     readme.write_text(f"# Front\n\n## Results\n\n{BEGIN}\n{END}\n\nmore text\n")
     monkeypatch.setattr(results, "README", readme)
-    results.main([f"data.out={data}", f"eval.out={out}", "eval.checkpoint=outputs/sft/last.ckpt"])
-    page = readme.read_text()
-    assert page.startswith("# Front\n\n## Results\n\n") and page.endswith(f"{END}\n\nmore text\n")
-    body = page.split(BEGIN)[1].split(END)[0]
-    assert "| SFT draft | 59.6 |" in body and "211 test scenes" in body and "`outputs/sft/last.ckpt`" in body
+    monkeypatch.setattr(results, "RESULTS", page)
+    args = [f"data.out={data}", f"eval.out={out}", f"grid.report={report}", "grid.out=outputs/grid"]
+    results.main(args)
+    text = readme.read_text()
+    assert text.startswith("# Front\n\n## Results\n\n") and text.endswith(f"{END}\n\nmore text\n")
+    body = text.split(BEGIN)[1].split(END)[0]
+    assert "| RL draft | 59.6 |" in body and "211 test scenes" in body
+    assert "`outputs/grid/rl/composed-s0/last.ckpt`" in body
     assert json.loads((data / "manifest.json").read_text())["content_hash"][:12] in body
-    results.main([f"data.out={data}", f"eval.out={out}", "eval.checkpoint=outputs/sft/last.ckpt"])
-    assert readme.read_text() == page
+    section = page.read_text().split("<!-- results:default:begin -->")[1]
+    assert section.startswith("\n## Grid `default`\n\nCode `abc`.\n\n### Table 3")
+    assert "](results/default/table3_components.png)" in section
+    assert (page.parent / "results" / "default" / "table3_components.png").read_bytes() == b"png bytes"
+    rendered = (readme.read_text(), page.read_text())
+    results.main(args)
+    assert (readme.read_text(), page.read_text()) == rendered
+    ngsim = [*args, "grid.name=ngsim"]  # another grid: its own section, the README untouched
+    results.main(ngsim)
+    assert readme.read_text() == rendered[0] and "<!-- results:ngsim:begin -->" in page.read_text()
     with pytest.raises(SystemExit):
-        results.main([f"data.out={data}", f"eval.out={tmp_path / 'none'}"])
+        results.main([f"data.out={data}", f"eval.out={tmp_path / 'none'}", f"grid.report={report}"])

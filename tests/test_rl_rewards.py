@@ -19,7 +19,7 @@ import ray
 import ray.cloudpickle
 
 from pipeline.config import load_config
-from pipeline.rl.ray_runtime import isolated_ray_env
+from pipeline.ray_runtime import isolated_ray_env
 from pipeline.rl.rewards import RewardError, RewardPool
 from pipeline.scene import Agents, MapData, Sample
 

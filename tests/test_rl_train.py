@@ -151,8 +151,8 @@ def test_first_step_matches_a_manual_reconstruction_and_logs_to_mlflow(world):
     run = mlflow.search_runs(experiment_names=[cfg.tracking.experiment], output_format="list",
                              order_by=["start_time DESC"])[0]
     assert run.data.tags["stage"] == "rl"
-    for key in ("reward_mean", "reward_std", "kl", "clip_fraction", "reward_wait_share",
-                "test_before/draft/pdms", "test_after/autoedit/pdms"):
+    for key in ("rl/reward_mean", "rl/reward_std", "rl/kl", "rl/clip_fraction", "rl/reward_wait_share",
+                "rl/before/draft/pdms", "rl/after/autoedit/pdms"):
         assert key in run.data.metrics, key
     assert run.data.params["rl.credit_edit"] == "True"
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +22,7 @@ from pipeline.evaluation.baselines import BASELINES, METRICS
 from pipeline.evaluation.bootstrap import ClusterBootstrap, Interval
 
 SCENES = "scenes.csv"  # the per-scene file the evaluate stage writes into eval.out (pipeline.evaluation.report)
+NUMERIC_EXTRAS = ("goals_valid", "autoedit_tokens")  # its per-scene counts besides the scores
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,7 @@ class SceneScores:
     groups: list[str]
     columns: dict[str, np.ndarray]  # "<method>.<metric>" -> (scenes,) values
     frames: list[str]  # each scene's frame kind under the run's decode.schedule ("full" where the file has none)
+    extra: dict[str, np.ndarray] = field(default_factory=dict)  # other numeric columns (autoedit_tokens, ...)
 
     @property
     def methods(self) -> list[str]:
@@ -72,10 +74,22 @@ def read_scenes(path: str | Path) -> SceneScores:
                 raise ValueError(f"{path}: line {line}, column {c}: expected a score in [0, 1], got {r[c]!r}")
             values.append(v)
         columns[c] = np.asarray(values)
-    return SceneScores(path, keys, [r["group"] for r in rows], columns, [r.get("frame") or "full" for r in rows])
+    extra = {c: _numbers(path, rows, c) for c in NUMERIC_EXTRAS if c in header}
+    return SceneScores(path, keys, [r["group"] for r in rows], columns, [r.get("frame") or "full" for r in rows],
+                       extra)
 
 
-def _aligned(a: SceneScores, b: SceneScores) -> np.ndarray:
+def _numbers(path: Path, rows: list[dict], column: str) -> np.ndarray:
+    values = []
+    for line, r in enumerate(rows, start=2):
+        try:
+            values.append(float(r[column]))
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: line {line}, column {column}: expected a number, got {r[column]!r}") from None
+    return np.asarray(values)
+
+
+def aligned(a: SceneScores, b: SceneScores) -> np.ndarray:
     """Index into b's scenes in a's order, after checking both evaluated the same scenes in the same clusters."""
     where = {k: i for i, k in enumerate(b.keys)}
     only_a = [k for k in a.keys if k not in where]
@@ -94,7 +108,8 @@ def _aligned(a: SceneScores, b: SceneScores) -> np.ndarray:
 
 def _subset(run: SceneScores, rows: np.ndarray) -> SceneScores:
     return SceneScores(run.path, [run.keys[i] for i in rows], [run.groups[i] for i in rows],
-                       {c: v[rows] for c, v in run.columns.items()}, [run.frames[i] for i in rows])
+                       {c: v[rows] for c, v in run.columns.items()}, [run.frames[i] for i in rows],
+                       {c: v[rows] for c, v in run.extra.items()})
 
 
 def restrict_frames(a: SceneScores, b: SceneScores, frames: str) -> tuple[SceneScores, SceneScores]:
@@ -104,7 +119,7 @@ def restrict_frames(a: SceneScores, b: SceneScores, frames: str) -> tuple[SceneS
         return a, b
     if frames not in FRAME_KINDS:
         raise ValueError(f"frames: expected all or one of {FRAME_KINDS}, got {frames!r}")
-    index = _aligned(a, b)
+    index = aligned(a, b)
     kept = np.flatnonzero([b.frames[i] == frames for i in index])
     if not len(kept):
         raise ValueError(f"{b.path}: no {frames} frames to compare on")
@@ -117,7 +132,7 @@ def compare(a: SceneScores, b: SceneScores, resamples: int = 2000, seed: int = 0
     both runs have (the baselines are the same in both runs; see baselines_agree)."""
     if metric not in METRICS:
         raise ValueError(f"metric: expected one of {METRICS}, got {metric!r}")
-    index = _aligned(a, b)
+    index = aligned(a, b)
     methods = [m for m in a.methods if m in b.methods and m not in BASELINES]
     if not methods:
         raise ValueError(f"{a.path} and {b.path}: no planner row in common (first: {a.methods}, "
@@ -129,6 +144,6 @@ def compare(a: SceneScores, b: SceneScores, resamples: int = 2000, seed: int = 0
 def baselines_agree(a: SceneScores, b: SceneScores, tolerance: float = 1e-9) -> bool:
     """Whether the two runs scored the baselines alike on every scene: if not, they ran different scorer
     settings and their planner rows are not judged by the same rules."""
-    index = _aligned(a, b)
+    index = aligned(a, b)
     shared = [c for c in a.columns if c.split(".", 1)[0] in BASELINES and c in b.columns]
     return all(np.allclose(a.columns[c], b.columns[c][index], rtol=0.0, atol=tolerance) for c in shared)

@@ -1,7 +1,7 @@
 """Auxiliary route head, for training only: the route centreline ahead regressed from the prompt embeddings.
 
 The camera-only prompt (cameras, instruction, ego state) has to carry the lane geometry that route tokens would
-hand the model directly (on NGSIM the route-token planner scores higher, docs/findings.md). This head asks the
+hand the model directly (on NGSIM the route-token planner scored higher, docs/notes.md#route-tokens). This head asks the
 embeddings for it: K learned queries attend over the embedded prompt tokens (no backbone layer in between, so the
 geometry has to be in the camera tokens themselves, next to the instruction's intent) and each regresses one
 route point, in metres in the ego frame, as an offset from the straight road ahead (point k at k * spacing

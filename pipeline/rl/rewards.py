@@ -22,7 +22,7 @@ import numpy as np
 import ray
 
 from pipeline.config import Config, RLConfig
-from pipeline.rl.ray_runtime import connect
+from pipeline.ray_runtime import connect
 from pipeline.scene import FUTURE_STEPS, Sample
 
 log = logging.getLogger(__name__)
@@ -91,7 +91,7 @@ class RewardPool:
         self._starting: set[int] = set()  # slots of replacement workers that have not answered yet
         self._next_chunk_id = 0
         self.stats = RewardPoolStats()
-        self._owns_ray = connect(self._rl)
+        self._owns_ray = connect(self._rl.ray_address)
         try:
             self._actor = ray.remote(_RewardWorker).options(
                 num_cpus=self._rl.reward_worker_cpus, max_restarts=0, scheduling_strategy="SPREAD"

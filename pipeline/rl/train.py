@@ -214,11 +214,6 @@ def test_split_pdms(planner: Planner, cfg: Config) -> dict:
     return evaluate(planner, samples, eval_cfg).summary()
 
 
-def _test_metrics(summary: dict, when: str) -> dict[str, float]:
-    return {f"test_{when}/{method}/{m}": float(v) for method, per in summary.items() if isinstance(per, dict)
-            for m, v in per.items()}
-
-
 # --- checkpoints -----------------------------------------------------------------------------------------------
 
 
@@ -267,7 +262,7 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
     import mlflow
 
     from pipeline.rl.rewards import RewardPool
-    from pipeline.tracking import start_run
+    from pipeline.tracking import metric_names, start_run
 
     rl, out = cfg.rl, Path(cfg.rl.out)
     rollout_decode_config(cfg)  # the rollout policy's settings, checked before any work
@@ -296,7 +291,7 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
         tags = {"checkpoint": str(sft_path), "data": cfg.data.out, **({"resumed_from": str(resume)} if resume else {})}
         with start_run(cfg, "rl", tags=tags), concurrent.futures.ThreadPoolExecutor(1, "rewards") as background:
             test_before = state.get("test_before") or test_split_pdms(policy, cfg)
-            mlflow.log_metrics(_test_metrics(test_before, "before"), step=0)
+            mlflow.log_metrics(metric_names(test_before, "rl/before"), step=0)
 
             def save(step: int) -> None:
                 save_checkpoint(out / CHECKPOINT, policy, optimizer, config,
@@ -311,14 +306,14 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
                 metrics = rl_step(policy, reference, optimizer, samples, cfg, pool, background,
                                   step_generator(rl.seed, step, device))
                 history.append(metrics)
-                mlflow.log_metrics(metrics, step=step + 1)
+                mlflow.log_metrics(metric_names(metrics, "rl"), step=step + 1)
                 bar.set_postfix(reward=f"{metrics['reward_mean']:.3f}", kl=f"{metrics['kl']:.4f}")
                 if (step + 1) % rl.checkpoint_every == 0 or step + 1 == rl.steps:
                     save(step + 1)
             if start == rl.steps:  # nothing left to run: the checkpoint stays what it was
                 save(start)
             test_after = test_split_pdms(policy, cfg)
-            mlflow.log_metrics(_test_metrics(test_after, "after"), step=rl.steps)
+            mlflow.log_metrics(metric_names(test_after, "rl/after"), step=rl.steps)
             summary = run_summary(cfg, history, test_before, test_after)
             atomic_write_json(out / "metrics.json", summary)
             write_curve(out / "steps.csv", history)

@@ -11,7 +11,7 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
 
 from pipeline.config import Config, flat_params
-from pipeline.tracking import artifact_location, open_store, process_tags
+from pipeline.tracking import artifact_location, open_store, process_tags, run_name, run_tags
 
 _BATCH = 100  # MLflow takes at most 100 params per call
 
@@ -33,9 +33,8 @@ def sft_logger(cfg: Config, resume_run_id: str | None = None) -> MLFlowLogger:
     run_id = resume_run_id if resume_run_id and _run_exists(uri, resume_run_id) else None
     if run_id:
         _reopen(uri, run_id)
-    return MLFlowLogger(experiment_name=cfg.tracking.experiment, run_name="sft", tracking_uri=uri,
-                        tags={"stage": "sft", **process_tags()}, artifact_location=artifact_location(uri),
-                        run_id=run_id)
+    return MLFlowLogger(experiment_name=cfg.tracking.experiment, run_name=run_name("sft"), tracking_uri=uri,
+                        tags=run_tags(cfg, uri, "sft"), artifact_location=artifact_location(uri), run_id=run_id)
 
 
 @rank_zero_only

@@ -1,4 +1,5 @@
-"""Ray for the RL stage: join the configured cluster or start a quiet local instance.
+"""Ray for the RL stage's reward workers and the grid runner: join the configured cluster or start a quiet local
+instance.
 
 Ray 2.61 turns token authentication on by default. A fresh local instance writes ~/.ray/auth_token unless
 RAY_AUTH_TOKEN_PATH (a file that must exist and be non-empty) or RAY_AUTH_TOKEN names one; joining a cluster
@@ -21,24 +22,23 @@ from pathlib import Path
 
 import ray
 
-from pipeline.config import RLConfig
-
 log = logging.getLogger(__name__)
 
 _STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
-def connect(rl: RLConfig) -> bool:
+def connect(address: str = "") -> bool:
     """Make this process a Ray driver. True when this call connected (the caller then owns `ray.shutdown()`).
 
     Address: RAY_ADDRESS (`ray job submit` sets it; Ray gives it precedence over any argument), else
-    `rl.ray_address` ("auto", "host:port"), else Ray's own lookup: the cluster that a `ray start` on this machine
+    `address` (a setting such as rl.ray_address: "auto", "host:port"), else Ray's own lookup: the cluster that a
+    `ray start` on this machine
     recorded in its temp dir (so `ray submit` joins the head it runs on), else a new local instance with the
     machine's CPUs and no dashboard.
     """
     if ray.is_initialized():
         return False
-    address = os.environ.get("RAY_ADDRESS") or rl.ray_address or None
+    address = os.environ.get("RAY_ADDRESS") or address or None
     before = {sig: signal.getsignal(sig) for sig in _STOP_SIGNALS}  # ray.init puts its own on SIGTERM
     ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING)
     if _started_here():
