@@ -107,8 +107,8 @@ def headings_from_waypoints(xy: torch.Tensor) -> torch.Tensor:
     """(..., K, 2) -> (..., K) heading at each waypoint from its neighbours: the chord from the previous to the
     next waypoint (the origin, the ego at t0 with heading 0, before the first), the last from its own step.
     Central chords are the tangent of a uniformly sampled arc; the one-sided step direction lags a turn by half
-    a step, which costs the tokenized expert PDMS (docs/notes.md#the-expert-the-token-grid-and-navtest). Where the chord is shorter than 1 mm (the ego
-    stands still) the previous heading carries over."""
+    a step, which costs the tokenized expert PDMS (docs/notes.md#the-expert-the-token-grid-and-navtest). Where
+    the chord is shorter than 1 mm (the ego stands still) the previous heading carries over."""
     xy = torch.as_tensor(xy)
     pts = torch.cat([torch.zeros_like(xy[..., :1, :]), xy], dim=-2)  # origin, z_1 ... z_K
     ahead = torch.cat([pts[..., 2:, :], pts[..., -1:, :]], dim=-2)  # z_{i+1}, the last waypoint itself at the end
