@@ -128,13 +128,17 @@ def metric_names(values: dict, prefix: str) -> dict[str, float]:
     return out
 
 
+# What a pipeline runs: its uncommitted changes make another pipeline. Not dvc.lock (its stages rewrite it as they
+# finish) nor docs (edited while a long grid runs).
+PIPELINE_FILES = ("pipeline", "data_prep", "stages", "configs", "cluster", "dvc.yaml", "pyproject.toml")
+
+
 def pipeline_identity() -> dict[str, str]:
-    """What makes one pipeline invocation: the commit, a hash of the uncommitted changes to tracked files, the
-    params.yaml content and the DVC experiment's name, if any; `pipeline.id` is a hash of all of them."""
+    """What makes one pipeline invocation: the commit, a hash of the uncommitted changes to the code and recipes
+    (PIPELINE_FILES), the params.yaml content and the DVC experiment's name, if any; `pipeline.id` is a hash of
+    all of them."""
     try:
-        # dvc.lock changes as the pipeline's stages finish: not part of what the pipeline runs
-        commit, diff = git("rev-parse", "HEAD").strip(), git("diff", "HEAD", "--binary", "--", ".",
-                                                               ":(exclude)dvc.lock")
+        commit, diff = git("rev-parse", "HEAD").strip(), git("diff", "HEAD", "--binary", "--", *PIPELINE_FILES)
     except (OSError, subprocess.SubprocessError):
         commit, diff = "unknown (not a git checkout)", ""
     params = (REPO_ROOT / "params.yaml").read_bytes() if (REPO_ROOT / "params.yaml").is_file() else b""

@@ -3,7 +3,7 @@
     python -m stages.screenshots [out=docs] [store=sqlite:///mlruns.db] [experiment=reflectdrive2]
 
 Starts `mlflow server` on a free port of 127.0.0.1 on the store, loads in headless Chromium (Debian's `chromium`
-package) the experiment's runs table and the compare view of the latest pipeline run's cells, and saves
+package) the runs table of the latest pipeline run's cells and the compare view of its evaluation cells, and saves
 `mlflow_runs.png` and `mlflow_compare.png` under `out`. Everything it starts, it stops.
 """
 
@@ -53,11 +53,11 @@ def _browser() -> str:
                             "apt-get install chromium")
 
 
-def screenshot(browser: str, url: str, path: Path, profile: Path) -> None:
+def screenshot(browser: str, url: str, path: Path, profile: Path, size: str = "1600,1000") -> None:
     """One page as Chromium renders it after its scripts have run (a virtual-time budget lets the UI fetch)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     subprocess.run([browser, "--headless=new", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-                    f"--user-data-dir={profile}", "--window-size=1600,1000", "--virtual-time-budget=20000",
+                    f"--user-data-dir={profile}", f"--window-size={size}", "--virtual-time-budget=20000",
                     f"--screenshot={path}", url], check=True, capture_output=True, timeout=120)
     if not path.is_file() or path.stat().st_size == 0:
         raise RuntimeError(f"{path}: Chromium wrote no screenshot of {url}")
@@ -75,12 +75,17 @@ def pages(store: str, experiment: str, base: str) -> dict[str, str]:
                                  order_by=["attributes.start_time DESC"])
     if not parents:
         raise FileNotFoundError(f"{store}: no pipeline run in {experiment!r}; run `make repro` first")
-    children = client.search_runs([found.experiment_id], f"tags.`{PARENT_TAG}` = '{parents[0].info.run_id}' and "
-                                  "tags.stage = 'evaluate'", max_results=50)
-    ids = [r.info.run_id for r in children]
-    compare = urllib.parse.urlencode({"runs": json.dumps(ids), "experiments": json.dumps([found.experiment_id])})
-    return {"mlflow_runs.png": f"{base}/#/experiments/{found.experiment_id}",
-            "mlflow_compare.png": f"{base}/#/compare-runs?{compare}"}
+    cells = f"tags.`{PARENT_TAG}` = '{parents[0].info.run_id}'"
+    evaluated = client.search_runs([found.experiment_id], f"{cells} and tags.cell LIKE 'evaluate_%'", max_results=50)
+    compare = urllib.parse.urlencode({"runs": json.dumps([r.info.run_id for r in evaluated]),
+                                      "experiments": json.dumps([found.experiment_id])})
+    # workflowType=machine_learning: MLflow 3.18's UI opens every experiment on its GenAI pages unless the page
+    # asks for the model-training view (the toggle at its top left, remembered by the browser)
+    view = {"workflowType": "machine_learning"}
+    table = urllib.parse.urlencode({**view, "searchFilter": cells, "orderByKey": "metrics.`test/draft/pdms`",
+                                    "orderByAsc": "false"})
+    return {"mlflow_runs.png": f"{base}/#/experiments/{found.experiment_id}/runs?{table}",
+            "mlflow_compare.png": f"{base}/#/compare-runs?{compare}&{urllib.parse.urlencode(view)}"}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -106,7 +111,8 @@ def main(argv: list[str] | None = None) -> None:
             _wait_for(f"{base}/health", 90)
             with tempfile.TemporaryDirectory(prefix="rd2-chromium-") as profile:
                 for name, url in pages(store, options["experiment"], base).items():
-                    screenshot(browser, url, Path(options["out"]) / name, Path(profile))
+                    size = "1600,2200" if "compare" in name else "1800,1000"  # the compare page is long
+                    screenshot(browser, url, Path(options["out"]) / name, Path(profile), size)
                     print(f"{Path(options['out']) / name}: {url}", file=sys.stderr)
         finally:
             os.killpg(server.pid, 15)

@@ -114,9 +114,17 @@ def _in_order_of(reference: RowScores, scores: RowScores) -> RowScores:
                      scores.seed_means, scores.edited_tokens[index])
 
 
-def _spread(values: Sequence[float]) -> float:
-    """The seeds' standard deviation (0 for one seed)."""
-    return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+def _spread(values: Sequence[float]) -> float | None:
+    """The seeds' standard deviation (None for one seed)."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else None
+
+
+def _round(value: float | None) -> float | None:
+    return None if value is None else round(value, 4)
+
+
+def _fmt_spread(value: float | None) -> str:
+    return "–" if value is None else f"±{value:.1f}"
 
 
 def _metrics(scores: RowScores, method: str) -> dict:
@@ -154,9 +162,9 @@ def components_table(chain: list[RowScores], bootstrap: ClusterBootstrap) -> Tab
         metrics = _metrics(s, DRAFT)
         spread = _spread(s.seed_means[DRAFT])
         rows.append({"key": s.row.key, "row": s.row.label, **{m: round(v, 4) for m, v in metrics.items()},
-                     "pdms_seed_sd": round(spread, 4), "seeds": len(s.row.seeds),
+                     "pdms_seed_sd": _round(spread), "seeds": len(s.row.seeds),
                      **_delta_columns("delta_vs_above", delta)})
-        lines.append([s.row.label, *(f"{metrics[m]:.1f}" for m in METRICS), f"±{spread:.1f}", _fmt_delta(delta)])
+        lines.append([s.row.label, *(f"{metrics[m]:.1f}" for m in METRICS), _fmt_spread(spread), _fmt_delta(delta)])
     header = ["Training", *(METRIC_LABELS[m] for m in METRICS), "PDMS seed sd", "Δ PDMS vs row above [95% CI]"]
     return Table("table3_components", "Table 3: training components (draft, without AutoEdit)", rows,
                  _markdown(header, lines))
@@ -173,7 +181,7 @@ def autoedit_table(chain: list[RowScores], bootstrap: ClusterBootstrap) -> Table
         rows.append({"key": s.row.key, "row": s.row.label, "draft_pdms": round(draft, 4),
                      "autoedit_pdms": round(edited, 4), **_delta_columns("autoedit_gain", gain),
                      "autoedit_tokens_mean": round(tokens, 4),
-                     "scenes_edited": round(share, 4), "autoedit_seed_sd": round(_spread(s.seed_means[AUTOEDIT]), 4)})
+                     "scenes_edited": round(share, 4), "autoedit_seed_sd": _round(_spread(s.seed_means[AUTOEDIT]))})
         lines.append([s.row.label, f"{draft:.1f}", f"{edited:.1f}", _fmt_delta(gain), f"{tokens:.2f}",
                       f"{100 * share:.0f}%"])
     header = ["Training", "Draft PDMS", "+ AutoEdit PDMS", "AutoEdit gain [95% CI]", "Tokens rewritten / scene",
@@ -190,9 +198,9 @@ def credit_table(credits: list[RowScores], bootstrap: ClusterBootstrap) -> Table
         for method in (DRAFT, AUTOEDIT):
             delta = _paired(reference, s, method, method, bootstrap) if s is not reference else None
             row.update({f"{method}_pdms": round(s.mean(method), 4),
-                        f"{method}_seed_sd": round(_spread(s.seed_means[method]), 4),
+                        f"{method}_seed_sd": _round(_spread(s.seed_means[method])),
                         **_delta_columns(f"{method}_delta_vs_reference", delta)})
-            cells += [f"{s.mean(method):.1f} ±{_spread(s.seed_means[method]):.1f}", _fmt_delta(delta)]
+            cells += [f"{s.mean(method):.1f} {_fmt_spread(_spread(s.seed_means[method]))}", _fmt_delta(delta)]
         gain = _paired(s, s, DRAFT, AUTOEDIT, bootstrap)
         row.update(_delta_columns("autoedit_gain", gain))
         cells.append(_fmt_delta(gain))

@@ -54,13 +54,14 @@ def _csv(rows: list[dict]) -> bytes:
 
 
 def _bars(labels: list[str], series: dict[str, tuple[list[float], list[float]]], title: str) -> Figure:
-    """Grouped bars: for each series its PDMS per row and the seeds' sd as the error bar."""
+    """Grouped bars: for each series its PDMS per row and the seeds' sd as the error bar (none for one seed)."""
     fig = Figure(figsize=(1.6 + 1.3 * len(labels), 3.6), layout="constrained")
     ax = fig.add_subplot()
     width = 0.8 / len(series)
     x = np.arange(len(labels))
     for i, (name, (values, spread)) in enumerate(series.items()):
-        ax.bar(x + (i - (len(series) - 1) / 2) * width, values, width, yerr=spread, capsize=3, label=name)
+        errors = None if all(v is None for v in spread) else [v or 0.0 for v in spread]  # None: one seed
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, values, width, yerr=errors, capsize=3, label=name)
     ax.set_xticks(x, labels, rotation=15)
     ax.set_ylabel("PDMS")
     low = min(min(v) for v, _ in series.values())
@@ -79,7 +80,7 @@ def table_figure(table: Table) -> Figure:
         series = {m: ([r[f"{m}_pdms"] for r in table.rows], [r[f"{m}_seed_sd"] for r in table.rows])
                   for m in ("draft", "autoedit")}
     else:  # Table 1
-        series = {"draft": ([r["draft_pdms"] for r in table.rows], [0.0] * len(labels)),
+        series = {"draft": ([r["draft_pdms"] for r in table.rows], [None] * len(labels)),
                   "+ AutoEdit": ([r["autoedit_pdms"] for r in table.rows],
                                  [r["autoedit_seed_sd"] for r in table.rows])}
     return _bars(labels, series, table.title)
