@@ -16,10 +16,15 @@ def git(*args: str) -> str:
                           timeout=30).stdout
 
 
+# What a pipeline runs: the code and recipes. Not params.yaml (results state their settings on their own), nor
+# dvc.lock (stages rewrite it as they finish), nor docs (edited while a long grid runs).
+PIPELINE_FILES = ("pipeline", "data_prep", "stages", "configs", "cluster", "dvc.yaml", "pyproject.toml")
+
+
 def commit_description() -> str:
-    """The short commit, and whether tracked files differ from it (dvc.lock aside: stages rewrite it)."""
+    """The short commit, and whether the pipeline's files (PIPELINE_FILES) differ from it."""
     try:
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)dvc.lock").strip())
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", *PIPELINE_FILES).strip())
         return git("rev-parse", "--short", "HEAD").strip() + (" with uncommitted changes" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown (not a git checkout)"

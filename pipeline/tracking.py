@@ -32,7 +32,7 @@ from pathlib import Path
 
 from pipeline.config import Config, TrackingConfig, flat_params
 from pipeline.errors import ConfigError
-from pipeline.provenance import git
+from pipeline.provenance import PIPELINE_FILES, git
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 HOST_TAG, PID_TAG = "process.host", "process.pid"
@@ -126,11 +126,6 @@ def metric_names(values: dict, prefix: str) -> dict[str, float]:
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
             out[name] = float(value)
     return out
-
-
-# What a pipeline runs: its uncommitted changes make another pipeline. Not dvc.lock (its stages rewrite it as they
-# finish) nor docs (edited while a long grid runs).
-PIPELINE_FILES = ("pipeline", "data_prep", "stages", "configs", "cluster", "dvc.yaml", "pyproject.toml")
 
 
 def pipeline_identity() -> dict[str, str]:
