@@ -1,6 +1,7 @@
 # Recipe: the ablation grid on NGSIM (CommonRoad) with the route-token planner (configs/ngsim_route.yaml's model
 # and loss), two seeds per training cell, at a per-cell budget that fits this 2-core CPU (docs/grid.md):
-#   python -m stages.grid configs/grid_ngsim.yaml        (merges this into params.yaml, then builds the DAG)
+#   python -m stages.grid configs/grid_ngsim.yaml report  (merges this into params.yaml, then builds the grid's
+#                                                          report and what it needs)
 # Its outputs go under outputs/ngsim_grid/, beside the default pipeline's.
 data:
   source: commonroad
@@ -13,9 +14,9 @@ loss:
   field_margin: 1.15
   eps_safe: 0.0
 train:
-  max_steps: 300
+  max_steps: 200
   batch_size: 32
-  warmup_steps: 30
+  warmup_steps: 20
   checkpoint_every: 100
 rl:
   steps: 20
@@ -24,7 +25,7 @@ baselines:
   out: outputs/ngsim_grid/baselines
 eval:
   out: outputs/ngsim_grid/evaluate
-  stride: 3
+  stride: 6  # every 6th of the 2,892 test samples: about 480 scenes per cell
 export:
   out: outputs/ngsim_grid/export
 grid:
