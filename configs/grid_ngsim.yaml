@@ -19,13 +19,14 @@ train:
   warmup_steps: 20
   checkpoint_every: 100
 rl:
-  steps: 20
+  steps: 10
   reward_workers: 1  # an rl cell then reserves 2 CPUs (python -m stages.grid): the whole of this machine
 baselines:
   out: outputs/ngsim_grid/baselines
 eval:
   out: outputs/ngsim_grid/evaluate
-  stride: 6  # every 6th of the 2,892 test samples: about 480 scenes per cell
+  stride: 12  # every 12th of the 2,892 test samples: 241 scenes per cell
+  sweep_samples: 32
 export:
   out: outputs/ngsim_grid/export
 grid:

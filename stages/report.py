@@ -12,6 +12,7 @@ pipeline's parent run in MLflow and ends that run.
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 from data_prep.shards import read_manifest
@@ -20,7 +21,7 @@ from pipeline.errors import ConfigError
 from pipeline.evaluation.grid import build_tables, read_row, table_rows
 from pipeline.evaluation.grid_report import Provenance, table_metrics, write_report
 from pipeline.provenance import commit_description, machine_description
-from pipeline.tracking import metric_names, open_store, pipeline_identity, pipeline_parent, start_run
+from pipeline.tracking import PARENT_TAG, metric_names, open_store, start_run
 from stages.common import exit_on, parse_args
 
 
@@ -32,26 +33,24 @@ def settings_line(cfg: Config) -> str:
 
 
 def _log(cfg: Config, metrics: dict, files: list[Path], provenance: Provenance) -> None:
-    import os
-
+    """The report's run; under DVC also its parent, the pipeline's run, which gets the tables too and ends here."""
     import mlflow
 
-    from pipeline.tracking import STAGE_ENV
-
     named = metric_names(metrics, "report")
+    report_md = Path(cfg.grid.report) / "report.md"
     with start_run(cfg, "report", tags={"data.content_hash": provenance.data_hash}) as run:
         mlflow.log_metrics(named)
         for path in files:
-            mlflow.log_artifact(str(path), artifact_path=path.parent.relative_to(cfg.grid.report).as_posix()
-                                if path.parent != Path(cfg.grid.report) else None)
-        uri = mlflow.get_tracking_uri()
-    if os.environ.get(STAGE_ENV):  # the pipeline's parent run holds the tables too, and ends here
+            folder = path.parent.relative_to(cfg.grid.report).as_posix()
+            mlflow.log_artifact(str(path), artifact_path=None if folder == "." else folder)
+        uri, parent = mlflow.get_tracking_uri(), run.data.tags.get(PARENT_TAG)
+    if parent:
         client = mlflow.MlflowClient(uri)
-        parent = pipeline_parent(uri, cfg.tracking.experiment, pipeline_identity())
-        client.log_batch(parent, metrics=[mlflow.entities.Metric(k, v, 0, 0) for k, v in named.items()])
-        client.log_artifact(parent, str(Path(cfg.grid.report) / "report.md"))
+        now = int(time.time() * 1000)
+        client.log_batch(parent, metrics=[mlflow.entities.Metric(k, v, now, 0) for k, v in named.items()])
+        client.log_artifact(parent, str(report_md))
         client.set_tag(parent, "pipeline.data_hash", provenance.data_hash)
-        client.set_tag(parent, "mlflow.note.content", (Path(cfg.grid.report) / "report.md").read_text())
+        client.set_tag(parent, "mlflow.note.content", report_md.read_text())
         client.set_terminated(parent, "FINISHED")
         print(f"MLflow: pipeline run {parent}, report run {run.info.run_id}", file=sys.stderr)
 

@@ -185,3 +185,31 @@ def test_the_report_stage_writes_the_tables_figures_and_metrics(tmp_path, monkey
         [mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").get_experiment_by_name("reflectdrive2")
          .experiment_id])
     assert run.data.metrics["report/table1_autoedit/rl-composed/autoedit_gain_mean"] == pytest.approx(5.0)
+
+
+def test_under_dvc_the_report_gives_its_tables_to_the_pipeline_run_and_ends_it(tmp_path, monkeypatch):
+    import mlflow
+
+    from pipeline import tracking
+    from stages import report
+
+    monkeypatch.setattr(tracking, "_opened", {})
+    grid = hand_made_grid(tmp_path)
+    final = tmp_path / "final"
+    for csv_name, png_name in SWEEP_FILES.values():
+        (final / csv_name).parent.mkdir(parents=True, exist_ok=True)
+        (final / csv_name).write_text("k_edit,pdms\n0,50.0\n")
+        (final / png_name).write_bytes(b"\x89PNG fake")
+    write_shards(tmp_path / "data", [driving_sample(0, "train"), driving_sample(1, "test")])
+    monkeypatch.setenv("DVC_STAGE", "report")
+    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    report.main([f"grid.out={grid.out}", f"grid.report={grid.report}", "grid.variants=[dlm,sap]",
+                 f"eval.out={final}", f"data.out={tmp_path / 'data'}", "eval.bootstrap_resamples=100",
+                 f"tracking.tracking_uri={store}"])
+    client = mlflow.MlflowClient(store)
+    runs = client.search_runs([client.get_experiment_by_name("reflectdrive2").experiment_id])
+    (parent,) = [r for r in runs if r.data.tags.get("stage") == "pipeline"]
+    (child,) = [r for r in runs if r.data.tags.get("stage") == "report"]
+    assert child.data.tags["mlflow.parentRunId"] == parent.info.run_id and parent.info.status == "FINISHED"
+    assert parent.data.metrics["report/table3_components/sft-sap/delta_vs_above_mean"] == pytest.approx(10.0)
+    assert "Table 3" in parent.data.tags["mlflow.note.content"]
