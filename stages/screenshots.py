@@ -3,7 +3,8 @@
     python -m stages.screenshots [out=docs] [store=sqlite:///mlruns.db] [experiment=reflectdrive2]
 
 Starts `mlflow server` on a free port of 127.0.0.1 on the store, loads in headless Chromium (Debian's `chromium`
-package) the runs table of the latest pipeline run's cells and the compare view of its evaluation cells, and saves
+package) the runs table of the latest pipeline run's cells (of those that evaluated cells) and the compare view of
+its evaluation cells, and saves
 `mlflow_runs.png` and `mlflow_compare.png` under `out`. Everything it starts, it stops.
 """
 
@@ -71,12 +72,16 @@ def pages(store: str, experiment: str, base: str) -> dict[str, str]:
     found = client.get_experiment_by_name(experiment)
     if found is None:
         raise FileNotFoundError(f"{store}: no experiment {experiment!r}; run `make repro` first")
-    parents = client.search_runs([found.experiment_id], "tags.stage = 'pipeline'", max_results=1,
+    parents = client.search_runs([found.experiment_id], "tags.stage = 'pipeline'", max_results=50,
                                  order_by=["attributes.start_time DESC"])
-    if not parents:
-        raise FileNotFoundError(f"{store}: no pipeline run in {experiment!r}; run `make repro` first")
-    cells = f"tags.`{PARENT_TAG}` = '{parents[0].info.run_id}'"
-    evaluated = client.search_runs([found.experiment_id], f"{cells} and tags.cell LIKE 'evaluate_%'", max_results=50)
+    for parent in parents:  # the latest pipeline run that evaluated grid cells (a rerun of one stage has none)
+        cells = f"tags.`{PARENT_TAG}` = '{parent.info.run_id}'"
+        evaluated = client.search_runs([found.experiment_id], f"{cells} and tags.cell LIKE 'evaluate_%'",
+                                       max_results=50)
+        if evaluated:
+            break
+    else:
+        raise FileNotFoundError(f"{store}: no pipeline run with evaluated cells in {experiment!r}; run `make repro`")
     compare = urllib.parse.urlencode({"runs": json.dumps([r.info.run_id for r in evaluated]),
                                       "experiments": json.dumps([found.experiment_id])})
     # workflowType=machine_learning: MLflow 3.18's UI opens every experiment on its GenAI pages unless the page
