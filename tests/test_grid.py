@@ -154,20 +154,28 @@ def test_dvc_yaml_puts_every_cell_where_the_report_reads_it():
         assert str(Path(cfg.eval.out) / files[0]) in deps["report"]
 
 
-def test_the_report_stage_writes_the_tables_figures_and_metrics(tmp_path, monkeypatch):
+def run_report_stage(root: Path) -> GridConfig:
+    """The report stage on the hand-made grid, a final evaluation's sweep files and a prepared data folder, logging
+    to root/mlflow.db; -> the grid."""
     from stages import report
 
-    grid = hand_made_grid(tmp_path)
-    final = tmp_path / "final"
+    grid = hand_made_grid(root)
+    final = root / "final"
     for csv_name, png_name in SWEEP_FILES.values():
         (final / csv_name).parent.mkdir(parents=True, exist_ok=True)
         (final / csv_name).write_text("k_edit,pdms\n0,50.0\n")
         (final / png_name).write_bytes(b"\x89PNG fake")
-    write_shards(tmp_path / "data", [driving_sample(0, "train"), driving_sample(1, "test")])
-    monkeypatch.delenv("DVC_STAGE", raising=False)
+    write_shards(root / "data", [driving_sample(0, "train"), driving_sample(1, "test")])
     report.main([f"grid.out={grid.out}", f"grid.report={grid.report}", "grid.variants=[dlm,sap]",
-                 f"eval.out={final}", f"data.out={tmp_path / 'data'}", "eval.bootstrap_resamples=100",
-                 f"tracking.tracking_uri=sqlite:///{tmp_path / 'mlflow.db'}"])
+                 f"eval.out={final}", f"data.out={root / 'data'}", "eval.bootstrap_resamples=100",
+                 f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}"])
+    return grid
+
+
+def test_the_report_stage_writes_the_tables_figures_and_metrics(tmp_path, monkeypatch):
+
+    monkeypatch.delenv("DVC_STAGE", raising=False)
+    grid = run_report_stage(tmp_path)
     out = Path(grid.report)
     for name in ("table3_components", "table1_autoedit", "credit_ablation"):
         assert (out / f"{name}.md").is_file() and (out / f"figures/{name}.png").stat().st_size > 1000
@@ -191,21 +199,11 @@ def test_under_dvc_the_report_gives_its_tables_to_the_pipeline_run_and_ends_it(t
     import mlflow
 
     from pipeline import tracking
-    from stages import report
 
     monkeypatch.setattr(tracking, "_opened", {})
-    grid = hand_made_grid(tmp_path)
-    final = tmp_path / "final"
-    for csv_name, png_name in SWEEP_FILES.values():
-        (final / csv_name).parent.mkdir(parents=True, exist_ok=True)
-        (final / csv_name).write_text("k_edit,pdms\n0,50.0\n")
-        (final / png_name).write_bytes(b"\x89PNG fake")
-    write_shards(tmp_path / "data", [driving_sample(0, "train"), driving_sample(1, "test")])
     monkeypatch.setenv("DVC_STAGE", "report")
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    report.main([f"grid.out={grid.out}", f"grid.report={grid.report}", "grid.variants=[dlm,sap]",
-                 f"eval.out={final}", f"data.out={tmp_path / 'data'}", "eval.bootstrap_resamples=100",
-                 f"tracking.tracking_uri={store}"])
+    run_report_stage(tmp_path)
     client = mlflow.MlflowClient(store)
     runs = client.search_runs([client.get_experiment_by_name("reflectdrive2").experiment_id])
     (parent,) = [r for r in runs if r.data.tags.get("stage") == "pipeline"]
