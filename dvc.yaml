@@ -1,11 +1,11 @@
 # The SFT loss terms in one plot (each sft cell's own plot entry shows the total): pipeline.losses.LOSS_TERMS and
 # the total (tests/test_layers.py holds them equal); runs with a term switched off lack its column, and this plot
-# reports it missing. The curve shown is the cell RL starts from, first seed.
+# reports it missing. The curve shown is the first cell RL starts from, first seed.
 plots:
   - sft_loss_terms:
       x: step
       y:
-        ${grid.out}/sft/${grid.rl_from}-s${grid.seeds.0}/loss_curve.csv: [dlm, field, sap, route_aux, total]
+        ${grid.out}/sft/${grid.rl_from.0}-s${grid.seeds.0}/loss_curve.csv: [dlm, field, sap, self, route_aux, total]
   - grid_draft_edit_sweep:
       x: k_edit
       y:
@@ -18,9 +18,10 @@ plots:
 # so `dvc repro` never reuses a result of other code.
 #
 # The ablation grid (docs/grid.md): the sft, rl and evaluate_* stages are matrices over params.yaml's grid
-# section; a cell is `sft@<variant>-<seed>`, `rl@<credit>-<seed>`, `evaluate_sft@<variant>-<seed>`, ... and its
-# folder is the one pipeline.evaluation.grid names (tests/test_grid.py holds them equal). `evaluate` and
-# `export` take the final checkpoint (RL of grid.rl_from, the first credit form and seed); `report` aggregates.
+# section; a cell is `sft@<variant>-<seed>`, `rl@<variant>-<credit>-<seed>`, `evaluate_sft@<variant>-<seed>`, ...
+# and its folder is the one pipeline.evaluation.grid names (tests/test_grid.py holds them equal). `evaluate` and
+# `export` take the final checkpoint (RL of the first grid.rl_from variant, the first credit form and seed);
+# `report` aggregates.
 stages:
   inputs:
     cmd: python -m stages.inputs
@@ -143,15 +144,16 @@ stages:
           y: total
   rl:
     matrix:
+      variant: ${grid.rl_from}
       credit: ${grid.credits}
       seed: ${grid.seeds}
     cmd: >-
       python -m stages.rl configs/grid/credit_${item.credit}.yaml rl.seed=${item.seed}
-      rl.checkpoint=${grid.out}/sft/${grid.rl_from}-s${item.seed}/last.ckpt
-      rl.out=${grid.out}/rl/${item.credit}-s${item.seed}
-      tracking.tags.credit=${item.credit} tracking.tags.seed=${item.seed}
+      rl.checkpoint=${grid.out}/sft/${item.variant}-s${item.seed}/last.ckpt
+      rl.out=${grid.out}/rl/${item.variant}-${item.credit}-s${item.seed}
+      tracking.tags.variant=${item.variant} tracking.tags.credit=${item.credit} tracking.tags.seed=${item.seed}
     deps:
-      - ${grid.out}/sft/${grid.rl_from}-s${item.seed}/last.ckpt
+      - ${grid.out}/sft/${item.variant}-s${item.seed}/last.ckpt
       - ${data.out}
       - configs/grid/credit_${item.credit}.yaml
       - data_prep/__init__.py
@@ -184,12 +186,12 @@ stages:
       - eval.best_of
       - eval.batch_size
     outs:
-      - ${grid.out}/rl/${item.credit}-s${item.seed}/last.ckpt
+      - ${grid.out}/rl/${item.variant}-${item.credit}-s${item.seed}/last.ckpt
     metrics:
-      - ${grid.out}/rl/${item.credit}-s${item.seed}/metrics.json:
+      - ${grid.out}/rl/${item.variant}-${item.credit}-s${item.seed}/metrics.json:
           cache: false
     plots:
-      - ${grid.out}/rl/${item.credit}-s${item.seed}/steps.csv:
+      - ${grid.out}/rl/${item.variant}-${item.credit}-s${item.seed}/steps.csv:
           cache: false
           x: step
           y: reward_mean
@@ -236,14 +238,16 @@ stages:
           cache: false
   evaluate_rl:
     matrix:
+      variant: ${grid.rl_from}
       credit: ${grid.credits}
       seed: ${grid.seeds}
     cmd: >-
-      python -m stages.evaluate eval.checkpoint=${grid.out}/rl/${item.credit}-s${item.seed}/last.ckpt eval.out=${grid.out}/evaluate/rl-${item.credit}-s${item.seed}
-      eval.label=RL-${item.credit} eval.sweep=none eval.figures=0
-      tracking.tags.credit=${item.credit} tracking.tags.seed=${item.seed}
+      python -m stages.evaluate eval.checkpoint=${grid.out}/rl/${item.variant}-${item.credit}-s${item.seed}/last.ckpt
+      eval.out=${grid.out}/evaluate/rl-${item.variant}-${item.credit}-s${item.seed}
+      eval.label=RL-${item.variant}-${item.credit} eval.sweep=none eval.figures=0
+      tracking.tags.variant=${item.variant} tracking.tags.credit=${item.credit} tracking.tags.seed=${item.seed}
     deps:
-      - ${grid.out}/rl/${item.credit}-s${item.seed}/last.ckpt
+      - ${grid.out}/rl/${item.variant}-${item.credit}-s${item.seed}/last.ckpt
       - ${data.out}
       - data_prep/__init__.py
       - data_prep/shards.py
@@ -268,17 +272,17 @@ stages:
       - eval
       - pdms
     metrics:
-      - ${grid.out}/evaluate/rl-${item.credit}-s${item.seed}/metrics.json:
+      - ${grid.out}/evaluate/rl-${item.variant}-${item.credit}-s${item.seed}/metrics.json:
           cache: false
     outs:
-      - ${grid.out}/evaluate/rl-${item.credit}-s${item.seed}/table.md:
+      - ${grid.out}/evaluate/rl-${item.variant}-${item.credit}-s${item.seed}/table.md:
           cache: false
-      - ${grid.out}/evaluate/rl-${item.credit}-s${item.seed}/scenes.csv:
+      - ${grid.out}/evaluate/rl-${item.variant}-${item.credit}-s${item.seed}/scenes.csv:
           cache: false
   evaluate:
-    cmd: python -m stages.evaluate eval.checkpoint=${grid.out}/rl/${grid.credits.0}-s${grid.seeds.0}/last.ckpt eval.label=RL
+    cmd: python -m stages.evaluate eval.checkpoint=${grid.out}/rl/${grid.rl_from.0}-${grid.credits.0}-s${grid.seeds.0}/last.ckpt eval.label=RL
     deps:
-      - ${grid.out}/rl/${grid.credits.0}-s${grid.seeds.0}/last.ckpt
+      - ${grid.out}/rl/${grid.rl_from.0}-${grid.credits.0}-s${grid.seeds.0}/last.ckpt
       - ${data.out}
       - data_prep/__init__.py
       - data_prep/shards.py
@@ -326,9 +330,9 @@ stages:
       - ${eval.out}/sweeps/goals.png:
           cache: false
   export:
-    cmd: python -m stages.export export.checkpoint=${grid.out}/rl/${grid.credits.0}-s${grid.seeds.0}/last.ckpt
+    cmd: python -m stages.export export.checkpoint=${grid.out}/rl/${grid.rl_from.0}-${grid.credits.0}-s${grid.seeds.0}/last.ckpt
     deps:
-      - ${grid.out}/rl/${grid.credits.0}-s${grid.seeds.0}/last.ckpt
+      - ${grid.out}/rl/${grid.rl_from.0}-${grid.credits.0}-s${grid.seeds.0}/last.ckpt
       - ${data.out}
       - data_prep/__init__.py
       - data_prep/shards.py

@@ -88,6 +88,12 @@ loss:
   eps_safe: 0.5
   field_margin: 0.0
   lambda_route_aux: 0.1
+  dlm_positions: masked
+  visible_weight: 0.1
+  sap_goal: clean
+  sap_scatter: 0.5
+  sap_scatter_bins: 2.0
+  lambda_self: 0.5
 train:
   max_steps: 120
   batch_size: 16
@@ -158,6 +164,7 @@ rl:
   lambda_kl: 0.01
   credit_edit: true
   credit_goal: true
+  edit_credit: decisions
   baseline: goal
   temperature: 1.0
   inner_steps: 2
@@ -171,6 +178,7 @@ rl:
   checkpoint_every: 10
   resume: ''
   eval_samples: 32
+  eval_sampled: true
   device: auto
   torch_threads: 0
   reward_workers: 2
@@ -199,7 +207,8 @@ grid:
   - draft
   seeds:
   - 0
-  rl_from: sap
+  rl_from:
+  - sap
   out: outputs/grid
   report: outputs/report
   cpus: 1.0

@@ -57,6 +57,15 @@ Schedule = _choices("Schedule", ("draft_edit", "asd"))
 FULL, LITE = FRAME_KINDS = ("full", "lite")  # the frames a schedule runs: draft_edit only full ones, asd both
 Sweep = _choices("Sweep", ("none", "draft_edit", "goals", "all"))
 Baseline = _choices("Baseline", ("goal", "group"))
+# Which positions L_DLM's cross-entropy covers: all 16 (eq. 1 as written), the masked ones only, or all with the
+# visible ones down-weighted by loss.visible_weight (docs/autoedit.md).
+DlmPositions = _choices("DlmPositions", ("all", "masked", "weighted"))
+# The goal of the SAP block's input: moved with the rest and supervised (eqs. 6-9 as written), or the clean goal
+# given and not supervised (AutoEdit's condition at inference: the goal is decided and never edited).
+SapGoal = _choices("SapGoal", ("perturbed", "clean"))
+# Which AutoEdit-round positions RL credits: those that changed (eq. 17's indicator), or every decision the commit
+# rule put to the policy (each low-confidence non-goal position, rewritten or kept).
+EditCredit = _choices("EditCredit", ("changed", "decisions"))
 
 
 # --- data ---------------------------------------------------------------------------------------------------
@@ -234,14 +243,26 @@ class LossConfig:
     # about the ego's half-width charges the overhang of its side rather than its centre (docs/model.md).
     field_margin: float = 0.0
     lambda_route_aux: float = 0.1  # weight of the auxiliary route loss where model.route_aux_points > 0
+    # How the objective trains the editor (docs/autoedit.md says why and what each measured); the paper's form is
+    # dlm_positions=all, sap_goal=perturbed, sap_scatter=0, lambda_self=0.
+    dlm_positions: DlmPositions = DlmPositions.masked
+    visible_weight: float = 0.1  # dlm_positions=weighted: a visible position's weight against a masked one's 1
+    sap_goal: SapGoal = SapGoal.clean
+    sap_scatter: float = 0.5  # share of the SAP input's non-goal tokens moved by per-token scatter (0 = none)
+    sap_scatter_bins: float = 2.0  # the scatter's standard deviation, in token bins, rounded to whole bins
+    lambda_self: float = 0.5  # weight of the self-correction pairs: the model's own one-step draft -> the expert
 
     def __post_init__(self) -> None:
+        _choice(self, "dlm_positions", DlmPositions, "loss.dlm_positions")
+        _choice(self, "sap_goal", SapGoal, "loss.sap_goal")
+        _require(0.0 <= self.sap_scatter <= 1.0, "loss.sap_scatter", "a share in [0, 1]", self.sap_scatter)
+        _require(0.0 <= self.visible_weight <= 1.0, "loss.visible_weight", "a weight in [0, 1]", self.visible_weight)
         _require(self.use_dlm or self.use_sap or self.use_field, "loss.use_dlm/use_sap/use_field",
                  "at least one term switched on", [self.use_dlm, self.use_sap, self.use_field])
         _require(0 < self.beta_min <= self.beta_max, "loss.beta_min/beta_max", "0 < beta_min <= beta_max",
                  [self.beta_min, self.beta_max])
         for key in ("alpha_max_deg", "lambda_sap", "lambda_field", "r_dac", "eps_safe", "field_margin",
-                    "lambda_route_aux"):
+                    "lambda_route_aux", "sap_scatter_bins", "lambda_self"):
             _require(getattr(self, key) >= 0, f"loss.{key}", ">= 0", getattr(self, key))
 
 
@@ -385,6 +406,7 @@ class RLConfig:
     lambda_kl: float = 0.01  # weight of the k3 KL estimate against the frozen reference (the SFT checkpoint)
     credit_edit: bool = True  # False: drafting-only credit (the ablation)
     credit_goal: bool = True  # the decision (goal tokens unmasked from the all-[MASK] block) as transition 0
+    edit_credit: EditCredit = EditCredit.decisions  # AutoEdit rounds: credit every commit decision or the changes only
     # goal: the goal step against the scene, later steps against their goal's drafts; group: eq. 16 for all
     baseline: Baseline = Baseline.goal
     temperature: float = 1.0  # of the rollout policy (goals, drafting, AutoEdit); ratios and the KL are under it
@@ -399,6 +421,7 @@ class RLConfig:
     checkpoint_every: int = 10  # steps between writes of out/last.ckpt (and always at the end)
     resume: str = ""  # "last" (out/last.ckpt) or a checkpoint path: continue that run
     eval_samples: int = 32  # first test samples scored (greedy, eval.best_of goals) before and after; 0 = all
+    eval_sampled: bool = True  # also score them sampled at rl.temperature (the rollout policy), not only greedy
     device: str = "auto"  # auto (cuda when available) | cpu | cuda | cuda:N
     torch_threads: int = 0  # trainer's CPU threads; 0 = the CPUs the reward workers leave free (at least 1)
     reward_workers: int = 2
@@ -414,6 +437,7 @@ class RLConfig:
 
     def __post_init__(self) -> None:
         _choice(self, "baseline", Baseline, "rl.baseline")
+        _choice(self, "edit_credit", EditCredit, "rl.edit_credit")
         for key in ("n_goals", "drafts_per_goal", "scenes_per_step", "inner_steps", "checkpoint_every",
                     "shuffle_buffer", "reward_workers", "reward_chunk_scenes"):
             _require(getattr(self, key) >= 1, f"rl.{key}", ">= 1", getattr(self, key))
@@ -443,14 +467,14 @@ GRID_RECIPES = DEFAULT_PARAMS.parent / "configs" / "grid"  # a grid factor's lev
 @dataclass(frozen=True)
 class GridConfig:
     """The ablation grid dvc.yaml's matrix stages run (docs/grid.md): SFT of every training variant with every
-    seed, RL of the `rl_from` variant with every credit form, each checkpoint evaluated on the test split, and the
+    seed, RL of every `rl_from` variant with every credit form, each checkpoint evaluated on the test split, and the
     report. A variant is the recipe configs/grid/<name>.yaml, a credit form configs/grid/credit_<name>.yaml."""
 
     name: str = "default"  # the grid's name in docs/results.md (one section per name)
     variants: list[str] = field(default_factory=lambda: ["dlm", "dacf", "sap"])  # Table 3's rows, in order
     credits: list[str] = field(default_factory=lambda: ["composed", "draft"])  # the first is the reference
     seeds: list[int] = field(default_factory=lambda: [0])  # the first one's final checkpoint is evaluated in full
-    rl_from: str = "sap"  # the SFT variant RL tunes
+    rl_from: list[str] = field(default_factory=lambda: ["sap"])  # the SFT variants RL tunes; the first is the reference
     out: str = "outputs/grid"  # sft/<variant>-s<seed>, rl/<credit>-s<seed>, evaluate/<cell>
     report: str = "outputs/report"  # the aggregated tables and figures (stage `report`)
     cpus: float = 1.0  # Ray CPUs each stage's task reserves under `python -m stages.grid` (rl: plus its rewards')
@@ -469,8 +493,9 @@ class GridConfig:
         _require(self.name.replace("_", "").replace("-", "").isalnum(), "grid.name", "letters, digits, - and _",
                  self.name)
         _require(self.cpus > 0 and self.gpus >= 0, "grid.cpus/gpus", "cpus > 0 and gpus >= 0", [self.cpus, self.gpus])
-        _require(self.rl_from in self.variants, "grid.rl_from", f"one of grid.variants {list(self.variants)}",
-                 self.rl_from)
+        _require(len(self.rl_from) > 0 and len(set(self.rl_from)) == len(self.rl_from)
+                 and set(self.rl_from) <= set(self.variants), "grid.rl_from",
+                 f"distinct names of grid.variants {list(self.variants)}, at least one", list(self.rl_from))
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,16 @@
 """The supervised objective of paper §4 (eq. 12): L_sup = L_DLM + λ_SAP L_SAP + λ_field L_field, in torch.
 
 - L_DLM (eq. 1): each action token masked with probability t ~ U(0, 1) (one t per sample), cross-entropy on all
-  16 positions.
+  16 positions (loss.dlm_positions=all, as written), on the masked ones only (masked), or on all with the visible
+  ones weighted by loss.visible_weight (weighted). Supervising a visible position teaches the model to copy its
+  input, and a model that copies never edits: a greedy draft is then a fixed point of AutoEdit (docs/autoedit.md).
 - L_SAP (eqs. 6-9): the expert waypoints perturbed before tokenization (arc-length rescale by β, then rotation
   by α about the ego origin); the perturbed tokens are the input, unmasked, and the clean tokens the target.
+  With loss.sap_goal=clean the input keeps the clean goal and the goal is not supervised (AutoEdit's condition:
+  the goal is decided, then never edited); loss.sap_scatter > 0 adds per-token scatter (whole bins) to the
+  input's non-goal tokens, the kind of error drafts make.
+- L_self (not the paper's; loss.lambda_self > 0): self-correction pairs. The DLM block's own argmax at its masked
+  positions (a one-step draft, detached) with the clean goal is the input, the expert's non-goal tokens the target.
 - L_field (eqs. 10-11): per waypoint, the product of the x and y marginals on the token grid against the DAC cost
   field of the sample's drivable area, with the log barrier -log(1 - p) C, summed over waypoints and cells.
 
@@ -25,11 +32,11 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from pipeline.config import LossConfig
+from pipeline.config import DlmPositions, LossConfig, SapGoal
 from pipeline.model.inputs import PlannerInputs
 from pipeline.model.planner import Planner
 from pipeline.model.spec import ModelSpec
-from pipeline.tokens import TrajectoryTokenizer, headings_from_waypoints
+from pipeline.tokens import TrajectoryTokenizer, headings_from_waypoints, non_goal_positions
 
 
 @dataclass(frozen=True)
@@ -43,6 +50,7 @@ LOSS_TERMS = (  # in the order L_sup sums them
     LossTerm("dlm", lambda cfg: 1.0, lambda cfg, spec: cfg.use_dlm),
     LossTerm("field", lambda cfg: cfg.lambda_field, lambda cfg, spec: cfg.use_field),
     LossTerm("sap", lambda cfg: cfg.lambda_sap, lambda cfg, spec: cfg.use_sap),
+    LossTerm("self", lambda cfg: cfg.lambda_self, lambda cfg, spec: cfg.use_dlm and cfg.lambda_self > 0),
     LossTerm("route_aux", lambda cfg: cfg.lambda_route_aux, lambda cfg, spec: spec.route_aux_points > 0),
 )
 TOTAL = "total"  # the weighted sum of the enabled terms
@@ -120,6 +128,22 @@ def perturb(xy: torch.Tensor, cfg: LossConfig, generator: torch.Generator | None
     return rotate(rescale_progress(xy, beta), alpha), beta, alpha
 
 
+def scatter_tokens(tokens: torch.Tensor, share: float, bins: float, tokenizer: TrajectoryTokenizer,
+                   generator: torch.Generator | None = None) -> torch.Tensor:
+    """Per-token scatter: each non-goal token moved, with probability `share`, by round(N(0, bins)) bins along its
+    own axis (clamped to the grid). The goal tokens are kept. (B, 16) ids -> (B, 16) ids."""
+    if share == 0 or bins == 0:
+        return tokens
+    u = torch.rand(tokens.shape, generator=generator, device=tokens.device)
+    step = torch.randn(tokens.shape, generator=generator, device=tokens.device).mul(bins).round().long()
+    moved = (u < share) & non_goal_positions(tokens.device)
+    is_x = torch.arange(tokens.shape[-1], device=tokens.device) % 2 == 0
+    offset = torch.where(is_x, tokenizer.x_offset, tokenizer.y_offset)
+    size = torch.where(is_x, tokenizer.n_x, tokenizer.n_y)
+    shifted = torch.minimum((tokens - offset + step).clamp(min=0), size - 1) + offset
+    return torch.where(moved, shifted, tokens)
+
+
 # --- masked diffusion (eq. 1) -------------------------------------------------------------------------------
 
 
@@ -132,9 +156,23 @@ def mask_tokens(tokens: torch.Tensor, mask_id: int, generator: torch.Generator |
     return torch.where(masked, torch.full_like(tokens, mask_id), tokens), masked, t
 
 
-def token_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """Mean over rows and all L positions of -log p(target): eq. 1 (masked input) and eq. 9 (perturbed input)."""
-    return F.cross_entropy(logits.flatten(0, 1).float(), targets.flatten())
+def token_cross_entropy(logits: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor | None = None
+                        ) -> torch.Tensor:
+    """-log p(target) averaged over rows and positions: all L of them (weights None, eqs. 1 and 9 as written), or
+    weighted by (B, L) `weights` (sum of w * CE / sum of w; 0 where every weight is 0)."""
+    per_token = F.cross_entropy(logits.flatten(0, 1).float(), targets.flatten(), reduction="none")
+    if weights is None:
+        return per_token.mean()
+    w = weights.flatten().to(per_token.dtype)
+    return (w * per_token).sum() / w.sum().clamp(min=1e-12)
+
+
+def dlm_weights(masked: torch.Tensor, cfg: LossConfig) -> torch.Tensor | None:
+    """(B, L) weights of L_DLM's positions under loss.dlm_positions (None: every position alike)."""
+    if cfg.dlm_positions == DlmPositions.all:
+        return None
+    visible = 0.0 if cfg.dlm_positions == DlmPositions.masked else cfg.visible_weight
+    return torch.where(masked, 1.0, visible)
 
 
 def token_accuracy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -204,9 +242,32 @@ def route_aux_loss(predicted: torch.Tensor, route_xy: torch.Tensor, route_valid:
     return (per_point * route_valid).sum() / route_valid.sum().clamp(min=1)
 
 
+def sap_block(targets: SupervisedTargets, cfg: LossConfig, tokenizer: TrajectoryTokenizer,
+              generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """The SAP block: -> (input ids (B, 16), the weights of its supervised positions (None: all 16), tokens
+    clamped to the grid by the perturbation)."""
+    perturbed = tokenizer.tokenize(perturb(targets.expert_xy, cfg, generator)[0])
+    tokens, weights = perturbed.tokens, None
+    if cfg.sap_goal == SapGoal.clean:
+        keep = non_goal_positions(tokens.device)
+        tokens = torch.where(keep, tokens, targets.tokens)
+        weights = keep.expand_as(tokens).float()
+    tokens = scatter_tokens(tokens, cfg.sap_scatter, cfg.sap_scatter_bins, tokenizer, generator)
+    return tokens, weights, perturbed.clamped.sum().float()
+
+
+def self_correction_block(dlm_logits: torch.Tensor, corrupted: torch.Tensor, masked: torch.Tensor,
+                          clean: torch.Tensor) -> torch.Tensor:
+    """The model's one-step draft of the DLM block: its argmax at the masked positions (no gradient), the visible
+    tokens as they were, the clean goal. (B, 16) ids."""
+    drafted = torch.where(masked, dlm_logits.detach().argmax(-1), corrupted)
+    return torch.where(non_goal_positions(clean.device), drafted, clean)
+
+
 class SupervisedObjective:
     """L_sup for one batch. The prompt is encoded once; the DLM block and the SAP block share its KV cache
-    and go through the action pass together."""
+    and go through the action pass together (the self-correction block, built from the DLM block's output, in
+    a second one)."""
 
     def __init__(self, tokenizer: TrajectoryTokenizer, cfg: LossConfig, spec: ModelSpec):
         self.tokenizer, self.cfg = tokenizer, cfg
@@ -214,22 +275,21 @@ class SupervisedObjective:
 
     def __call__(self, model: Planner, inputs: PlannerInputs, targets: SupervisedTargets,
                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """-> scalars: each active term by name, TOTAL, and the diagnostics dlm_acc / sap_acc, mask_rate and
-        sap_clamped where their block ran."""
+        """-> scalars: each active term by name, TOTAL, and the diagnostics dlm_acc / sap_acc / self_acc,
+        mask_rate, sap_clamped and self_wrong (share of the self block's non-goal inputs that are wrong) where
+        their block ran."""
         cfg, tok = self.cfg, self.tokenizer
         on = {t.name for t in self.terms}
         clean = targets.tokens
         b = clean.shape[0]
         blocks, out = [], {}
-        if on & {"dlm", "field"}:  # the field loss reads the marginals of the DLM block
+        if on & {"dlm", "field", "self"}:  # the field loss reads the marginals of the DLM block
             corrupted, masked, _ = mask_tokens(clean, tok.mask_id, generator)
             blocks.append(corrupted)
             out["mask_rate"] = masked.float().mean()
         if "sap" in on:
-            perturbed_xy, _, _ = perturb(targets.expert_xy, cfg, generator)
-            perturbed = tok.tokenize(perturbed_xy)
-            blocks.append(perturbed.tokens)
-            out["sap_clamped"] = perturbed.clamped.sum().float()
+            sap_tokens, sap_weights, out["sap_clamped"] = sap_block(targets, cfg, tok, generator)
+            blocks.append(sap_tokens)
         if "route_aux" in on:
             if targets.route_xy is None or targets.route_valid is None:
                 raise ValueError("model.route_aux_points is set but the targets carry no route points (build "
@@ -241,7 +301,7 @@ class SupervisedObjective:
         rows = torch.arange(b, device=clean.device).repeat(len(blocks))
         logits = model.action_logits(cache, torch.cat(blocks), rows).split(b)
         if "dlm" in on:
-            out["dlm"] = token_cross_entropy(logits[0], clean)
+            out["dlm"] = token_cross_entropy(logits[0], clean, dlm_weights(masked, cfg))
             out["dlm_acc"] = token_accuracy(logits[0], clean)
         if "field" in on:
             if targets.cost is None or targets.field_valid is None:
@@ -249,8 +309,15 @@ class SupervisedObjective:
                                  "pipeline.targets.TargetBuilder and the same loss config)")
             out["field"] = field_loss(logits[0], targets.cost, targets.field_valid, tok)
         if "sap" in on:
-            out["sap"] = token_cross_entropy(logits[-1], clean)
+            out["sap"] = token_cross_entropy(logits[-1], clean, sap_weights)
             out["sap_acc"] = token_accuracy(logits[-1], clean)
+        if "self" in on:
+            drafted = self_correction_block(logits[0], corrupted, masked, clean)
+            keep = non_goal_positions(clean.device).expand_as(clean).float()
+            self_logits = model.action_logits(cache, drafted)
+            out["self"] = token_cross_entropy(self_logits, clean, keep)
+            out["self_acc"] = token_accuracy(self_logits, clean)
+            out["self_wrong"] = (drafted != clean).float().mul(keep).sum() / keep.sum()
         total = logits[0].new_zeros(())
         for term in self.terms:
             total = total + term.weight(cfg) * out[term.name]

@@ -103,6 +103,11 @@ class TrajectoryTokenizer:
         return log_px[..., 0, :, None] + log_py[..., 0, None, :]
 
 
+def non_goal_positions(device: torch.device | str | None = None) -> torch.Tensor:
+    """(16,) bool: every action position but the goal's (x8, y8), built on the device (no host-to-device copy)."""
+    return torch.arange(ACTION_TOKENS, device=device) < GOAL_POSITIONS[0]
+
+
 def headings_from_waypoints(xy: torch.Tensor) -> torch.Tensor:
     """(..., K, 2) -> (..., K) heading at each waypoint from its neighbours: the chord from the previous to the
     next waypoint (the origin, the ego at t0 with heading 0, before the first), the last from its own step.

@@ -35,9 +35,13 @@ def main(argv: list[str] | None = None) -> None:
             refuse_settings_the_checkpoint_decides(cfg, trained_config(cfg.rl.checkpoint), cfg.rl.checkpoint, argv)
         torch.set_num_threads(trainer_threads(cfg))
         summary = train(cfg, progress=True)
-    before, after = summary["test_before"], summary["test_after"]
-    for method in ("draft", "autoedit"):
-        print(f"test PDMS {method:>8}: before {before[method]['pdms']:.1f}  after {after[method]['pdms']:.1f}")
+    for name in ("", "_sampled"):
+        if f"test_before{name}" not in summary:
+            continue
+        before, after = summary[f"test_before{name}"], summary[f"test_after{name}"]
+        for method in ("draft", "autoedit"):
+            print(f"test PDMS {method + name:>16}: before {before[method]['pdms']:.1f}  "
+                  f"after {after[method]['pdms']:.1f}")
     print(f"{summary['steps']} steps, reward {summary['reward_mean_first_step']:.3f} -> "
           f"{summary['reward_mean_last_quarter']:.3f} (last quarter) in {time.perf_counter() - start:.0f} s "
           f"-> {cfg.rl.out}", file=sys.stderr)

@@ -224,6 +224,8 @@ def test_autoedit_is_a_no_op_when_the_model_agrees_with_the_tokens():
         with torch.no_grad():
             rollout = run_steps(planner, cache, x, autoedit_steps(3, threshold, Sampling()), 1.0)
         assert torch.equal(rollout.final, x) and not rollout.changed.any()
+        # every non-goal position was put to the policy, which kept its token: decisions, not changes
+        assert rollout.decided[:, :, :14].all() and not rollout.decided[:, :, 14:].any()
 
 
 def test_autoedit_rewrites_low_confidence_tokens_but_never_the_goal_or_to_mask():
@@ -282,8 +284,12 @@ def test_the_record_is_consistent_and_replays_to_the_same_log_probs():
     plans = plan(planner, inputs, SAMPLED, drafts_per_goal=2, generator=torch.Generator().manual_seed(0))
     r = plans.rollout
     assert torch.equal(r.changed, r.states[:, 1:] != r.states[:, :-1])
-    assert (r.log_probs[~r.changed] == 0).all() and (r.log_probs[r.changed] < 0).all()
     assert r.changed[:, r.in_phase("edit")].any()  # the sampled editor did rewrite something
+    draft, edit = r.in_phase("draft"), r.in_phase("edit")
+    assert torch.equal(r.decided[:, draft], r.changed[:, draft])  # drafting decides what it unmasks
+    assert (r.decided | ~r.changed).all() and (r.decided[:, edit] & ~r.changed[:, edit]).any()  # kept decisions
+    assert not r.decided[:, :, list(GOAL_POSITIONS)].any()
+    assert (r.log_probs[~r.decided] == 0).all() and (r.log_probs[r.decided] < 0).all()
     cache = planner.encode_prompt(inputs)
     with torch.no_grad():
         replayed = replay_log_probs(planner, cache, r, plans.rows)

@@ -52,7 +52,15 @@ def test_evaluation_scores_baselines_like_the_scorer_and_best_of_n_bounds_single
         assert summary[method]["pdms"] == pytest.approx(100 * np.mean([r[method]["pdms"] for r in result.rows]))
         assert all(0.0 <= summary[method][m] <= 100.0 for m in METRICS)
     text = table(summary, "SFT", 3)
-    assert text.count("\n") == 2 + len(result.methods)
+    assert text.count("\n") == 2 + len(result.methods) + 2  # the table, then a blank line and AutoEdit's line
+    # AutoEdit's diagnostics agree with the per-scene record
+    rounds = np.asarray(result.edit_rounds)
+    assert rounds.shape == (4, 2) and list(summary["autoedit_tokens_per_round"]) == ["1", "2"]
+    assert (rounds.sum(1) >= np.asarray(result.edited_tokens)).all()  # a token rewritten twice counts twice
+    diff = [r["autoedit"]["pdms"] - r["draft"]["pdms"] for r in result.rows]
+    assert summary["autoedit_better_scenes"] == pytest.approx(np.mean(np.asarray(diff) > 0))
+    assert sum(summary[f"autoedit_{k}_scenes"] for k in ("better", "worse", "unchanged")) == pytest.approx(1)
+    assert 0 <= summary["copy_rate_visible"] <= 1 and "copy rate at visible positions" in text
     assert f"| Human log | {summary['human']['nc']:.1f} |" in text
     assert "| SFT + AutoEdit, best-of-3 (oracle) |" in text
     assert 1 <= len(result.goal_figures) <= 2 and 1 <= len(result.edit_figures) <= 2

@@ -6,7 +6,7 @@ import pytest
 import shapely
 import torch
 
-from pipeline.config import LossConfig
+from pipeline.config import ConfigError, LossConfig
 from pipeline.errors import DataError
 from pipeline.losses import (
     LOSS_TERMS,
@@ -14,6 +14,7 @@ from pipeline.losses import (
     SupervisedObjective,
     active_terms,
     arc_lengths,
+    dlm_weights,
     field_log_barrier,
     field_loss,
     mask_tokens,
@@ -21,6 +22,9 @@ from pipeline.losses import (
     rescale_progress,
     rotate,
     route_aux_loss,
+    sap_block,
+    scatter_tokens,
+    self_correction_block,
     token_cross_entropy,
 )
 from pipeline.model.inputs import inputs_from_samples
@@ -331,19 +335,21 @@ def test_targets_from_samples():
 
 
 def test_supervised_loss_combines_the_switched_terms():
-    cfg = LossConfig(lambda_sap=0.3, lambda_field=0.02)
+    cfg = LossConfig(lambda_sap=0.3, lambda_field=0.02, lambda_self=0.4)
     planner, tok, inputs, targets = make_batch(cfg)
     full = SupervisedObjective(tok, cfg, planner.spec)(planner, inputs, targets, torch.Generator().manual_seed(5))
-    expected = full["dlm"] + 0.3 * full["sap"] + 0.02 * full["field"]
+    expected = full["dlm"] + 0.3 * full["sap"] + 0.02 * full["field"] + 0.4 * full["self"]
     torch.testing.assert_close(full[TOTAL], expected)
     assert float(full["field"].detach()) > 0 and 0 <= float(full["dlm_acc"]) <= 1
+    assert 0 < float(full["self_wrong"]) < 1  # an untrained model's one-step draft is partly wrong
 
-    # The same draws (mask first, then perturbation) with SAP off: the DLM and field terms are unchanged.
-    no_sap = LossConfig(use_sap=False, lambda_field=0.02)
+    # The same draws (mask first, then perturbation) with SAP off: the DLM, field and self terms are unchanged.
+    no_sap = LossConfig(use_sap=False, lambda_field=0.02, lambda_self=0.4)
     part = SupervisedObjective(tok, no_sap, planner.spec)(planner, inputs, targets, torch.Generator().manual_seed(5))
     assert "sap" not in part
     torch.testing.assert_close(part["dlm"], full["dlm"])
-    torch.testing.assert_close(part[TOTAL], full["dlm"] + 0.02 * full["field"])
+    torch.testing.assert_close(part["self"], full["self"])
+    torch.testing.assert_close(part[TOTAL], full["dlm"] + 0.02 * full["field"] + 0.4 * full["self"])
 
     only_sap = LossConfig(use_dlm=False, use_field=False)
     _, _, _, plain = make_batch(only_sap)
@@ -357,11 +363,84 @@ def test_supervised_loss_combines_the_switched_terms():
 
 
 def test_the_terms_are_declared_once_and_summed_where_they_are_on():
-    assert [t.name for t in LOSS_TERMS] == ["dlm", "field", "sap", "route_aux"]
-    cfg = LossConfig(use_sap=False, lambda_field=0.3, lambda_route_aux=0.7)
-    assert [t.name for t in active_terms(cfg, MODEL.spec())] == ["dlm", "field"]
-    assert [t.name for t in active_terms(cfg, AUX_MODEL.spec())] == ["dlm", "field", "route_aux"]
-    assert [t.weight(cfg) for t in LOSS_TERMS] == [1.0, 0.3, 0.5, 0.7]
+    assert [t.name for t in LOSS_TERMS] == ["dlm", "field", "sap", "self", "route_aux"]
+    cfg = LossConfig(use_sap=False, lambda_field=0.3, lambda_route_aux=0.7, lambda_self=0.2)
+    assert [t.name for t in active_terms(cfg, MODEL.spec())] == ["dlm", "field", "self"]
+    assert [t.name for t in active_terms(cfg, AUX_MODEL.spec())] == ["dlm", "field", "self", "route_aux"]
+    assert [t.weight(cfg) for t in LOSS_TERMS] == [1.0, 0.3, 0.5, 0.2, 0.7]
+    # the self-correction pairs are built from the DLM block: off with it, and off at weight 0
+    assert "self" not in [t.name for t in active_terms(dataclasses.replace(cfg, use_dlm=False), MODEL.spec())]
+    assert "self" not in [t.name for t in active_terms(dataclasses.replace(cfg, lambda_self=0.0), MODEL.spec())]
+
+
+def test_dlm_positions_weight_the_cross_entropy_by_hand():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 16, 9, generator=g)
+    targets = torch.randint(0, 9, (2, 16), generator=g)
+    masked = torch.rand(2, 16, generator=g) < 0.5
+    per_token = -torch.log_softmax(logits, -1).gather(-1, targets[..., None])[..., 0]
+
+    def loss(positions: str, visible_weight: float = 0.1) -> torch.Tensor:
+        cfg = LossConfig(dlm_positions=positions, visible_weight=visible_weight)
+        return token_cross_entropy(logits, targets, dlm_weights(masked, cfg))
+
+    torch.testing.assert_close(loss("all"), per_token.mean())  # eq. 1 as written
+    torch.testing.assert_close(loss("masked"), per_token[masked].mean())
+    expected = (per_token[masked].sum() + 0.25 * per_token[~masked].sum()) / (masked.sum() + 0.25 * (~masked).sum())
+    torch.testing.assert_close(loss("weighted", 0.25), expected)
+    torch.testing.assert_close(loss("weighted", 1.0), loss("all"))
+    torch.testing.assert_close(loss("weighted", 0.0), loss("masked"))
+    with pytest.raises(ConfigError, match="loss.dlm_positions"):
+        LossConfig(dlm_positions="visible")
+    with pytest.raises(ConfigError, match="loss.visible_weight"):
+        LossConfig(visible_weight=1.5)
+
+
+def test_sap_block_with_the_clean_goal_keeps_and_leaves_the_goal_unsupervised():
+    tok = TrajectoryTokenizer(TOKENS)
+    _, _, _, targets = make_batch(LossConfig(use_field=False), n=3)
+    paper = LossConfig(sap_goal="perturbed", sap_scatter=0.0, beta_min=1.2, beta_max=1.3)
+    moved, weights, _ = sap_block(targets, paper, tok, torch.Generator().manual_seed(1))
+    assert weights is None and not torch.equal(moved[:, 14:], targets.tokens[:, 14:])  # eqs. 6-9: the goal moves
+    clean = dataclasses.replace(paper, sap_goal="clean")
+    kept, weights, _ = sap_block(targets, clean, tok, torch.Generator().manual_seed(1))
+    assert torch.equal(kept[:, 14:], targets.tokens[:, 14:])  # the inference condition: the goal is given
+    assert torch.equal(kept[:, :14], moved[:, :14])  # the same perturbation elsewhere
+    assert weights.tolist() == [[1.0] * 14 + [0.0] * 2] * 3
+
+
+def test_scatter_moves_non_goal_tokens_by_whole_bins_along_their_own_axis():
+    tok = TrajectoryTokenizer(TOKENS)
+    n = 4000
+    centre = torch.tensor([tok.n_x // 2, tok.n_x + tok.n_y // 2] * 8).expand(n, 16)
+    g = torch.Generator().manual_seed(0)
+    assert torch.equal(scatter_tokens(centre, 0.0, 2.0, tok, g), centre)
+    out = scatter_tokens(centre, 0.5, 2.0, tok, g)
+    assert torch.equal(out[:, 14:], centre[:, 14:])  # the goal is never moved
+    step = (out - centre)[:, :14].double()
+    # moved with probability 0.5 by round(N(0, 2)): P(step != 0) = 0.5 * P(|N(0, 2)| >= 0.5) = 0.5 * 0.8026
+    assert abs(float((step != 0).double().mean()) - 0.5 * 0.8026) < 0.02
+    assert abs(float(step.pow(2).mean()) - 0.5 * (4 + 1 / 12)) < 0.2  # E[round(N)^2] ~ 4 + 1/12
+    edge = torch.tensor([0, tok.n_x] * 8).expand(n, 16)  # the first bins: moves below them are clamped
+    out = scatter_tokens(edge, 1.0, 3.0, tok, g)
+    assert (out[:, 0::2] >= 0).all() and (out[:, 0::2] < tok.n_x).all()
+    assert (out[:, 1::2] >= tok.n_x).all() and (out[:, 1::2] < tok.n_x + tok.n_y).all()
+
+
+def test_self_correction_block_is_the_one_step_draft_with_the_clean_goal():
+    clean = torch.arange(16)[None].repeat(2, 1)
+    corrupted = clean.clone()
+    masked = torch.zeros(2, 16, dtype=torch.bool)
+    masked[0, [1, 5, 15]] = True
+    masked[1, [0, 14]] = True
+    corrupted[masked] = 99
+    logits = torch.zeros(2, 16, 100)
+    logits[..., 42] = 1.0  # the model says 42 everywhere
+    out = self_correction_block(logits.requires_grad_(), corrupted, masked, clean)
+    expected = clean.clone()
+    expected[0, [1, 5]] = 42  # its guesses where it was masked; the goal (14, 15) clean; the rest as shown
+    expected[1, 0] = 42
+    assert torch.equal(out, expected) and not out.requires_grad
 
 
 def test_supervised_loss_trains_the_planner():
@@ -432,7 +511,7 @@ def test_route_aux_term_joins_the_objective():
     cache, predicted = planner.encode_prompt_with_route_aux(inputs)
     torch.testing.assert_close(out["route_aux"], route_aux_loss(predicted, targets.route_xy, targets.route_valid))
     torch.testing.assert_close(out[TOTAL], out["dlm"] + 0.5 * out["sap"] + 0.1 * out["field"]
-                               + 0.7 * out["route_aux"])
+                               + cfg.lambda_self * out["self"] + 0.7 * out["route_aux"])
     # The same prompt cache as the plain encoding: plans never see the head.
     plain = planner.encode_prompt(inputs)
     for a, b in zip(cache.keys + cache.values, plain.keys + plain.values):

@@ -118,9 +118,9 @@ def test_loss_curve_holds_every_step_and_the_weighted_total(straight_run):
     out, result = straight_run
     rows = curve(out / "loss_curve.csv")
     assert [int(r["step"]) for r in rows] == list(range(8))  # 0-based, as MLflow's steps
-    assert list(rows[0]) == ["step", "dlm", "field", "sap", "total"]  # L_sup's order (pipeline.losses.LOSS_TERMS)
-    for r in rows:  # the defaults: lambda_sap 0.5, lambda_field 0.1
-        total = float(r["dlm"]) + 0.5 * float(r["sap"]) + 0.1 * float(r["field"])
+    assert list(rows[0]) == ["step", "dlm", "field", "sap", "self", "total"]  # L_sup's order (LOSS_TERMS)
+    for r in rows:  # the defaults: lambda_sap 0.5, lambda_field 0.1, lambda_self 0.5
+        total = float(r["dlm"]) + 0.5 * float(r["sap"]) + 0.1 * float(r["field"]) + 0.5 * float(r["self"])
         assert float(r["total"]) == pytest.approx(total, rel=1e-4)
     assert result.metrics["train"]["last"]["total"] == pytest.approx(float(rows[-1]["total"]), rel=1e-5)
 
@@ -137,7 +137,7 @@ def test_a_loss_curve_recorded_in_another_term_order_resumes_column_by_column(tm
 
 def test_dlm_only_run_has_only_its_terms(data_dir, tmp_path):
     result = train_sft(config(data_dir, tmp_path, "loss.use_sap=false", "loss.use_field=false",
-                              "train.max_steps=2"), tracking=False)
+                              "loss.lambda_self=0", "train.max_steps=2"), tracking=False)
     assert list(curve(tmp_path / "loss_curve.csv")[0]) == ["step", "dlm", "total"]
     assert {"dlm", "dlm_acc", "token_acc"} <= set(result.metrics["test"])
     assert not {"sap", "field", "sap_acc"} & set(result.metrics["test"])
@@ -147,9 +147,10 @@ def test_route_aux_run_logs_its_term_in_the_total(data_dir, tmp_path):
     result = train_sft(config(data_dir, tmp_path, "model.route_aux_points=4", "loss.lambda_route_aux=0.5",
                               "train.max_steps=2"), tracking=False)
     rows = curve(tmp_path / "loss_curve.csv")
-    assert list(rows[0]) == ["step", "dlm", "field", "sap", "route_aux", "total"]
+    assert list(rows[0]) == ["step", "dlm", "field", "sap", "self", "route_aux", "total"]
     for r in rows:
-        total = float(r["dlm"]) + 0.5 * float(r["sap"]) + 0.1 * float(r["field"]) + 0.5 * float(r["route_aux"])
+        total = (float(r["dlm"]) + 0.5 * float(r["sap"]) + 0.1 * float(r["field"]) + 0.5 * float(r["self"])
+                 + 0.5 * float(r["route_aux"]))
         assert float(r["total"]) == pytest.approx(total, rel=1e-4)
     assert result.metrics["test"]["route_aux"] > 0
 
@@ -263,7 +264,7 @@ def test_validation_metrics_match_a_direct_pass_over_the_test_split(data_dir, st
     assert test["token_acc"] == pytest.approx(float(acc), abs=1e-6)
     assert test["ade_m"] == pytest.approx(float(err.mean()), rel=1e-5)
     assert test["fde_m"] == pytest.approx(float(err[:, -1].mean()), rel=1e-5)
-    assert {"total", "dlm", "sap", "field", "dlm_acc", "sap_acc"} <= set(test)
+    assert {"total", "dlm", "sap", "field", "self", "dlm_acc", "sap_acc", "self_acc"} <= set(test)
     assert on_disk["train"]["samples"] == 8 * 4
 
 

@@ -7,7 +7,9 @@ every position, and commits it where the commit mask m^(k) says:
 
 i.e. the low-confidence non-goal tokens whose proposal differs (a commit that keeps the token is no
 transition). x^(k+1) = m * x^ + (1 - m) * x^(k). The goal tokens never change and nothing becomes [MASK]:
-proposals come from logits in which [MASK] is -inf.
+proposals come from logits in which [MASK] is -inf. The low-confidence non-goal positions are the round's
+decisions: the proposal there is the policy's choice whether it rewrites the token or keeps it, and RL can
+credit either (rl.edit_credit).
 """
 
 from __future__ import annotations
@@ -19,14 +21,9 @@ import torch
 
 from pipeline.decode.policy import Sampling, choose_tokens
 from pipeline.decode.steps import Step, StepResult
-from pipeline.tokens import ACTION_TOKENS, GOAL_POSITIONS
+from pipeline.tokens import ACTION_TOKENS, GOAL_POSITIONS, non_goal_positions
 
 assert GOAL_POSITIONS == (ACTION_TOKENS - 2, ACTION_TOKENS - 1), "the goal is the last waypoint (x8, y8)"
-
-
-def editable_positions(device: torch.device | str | None = None) -> torch.Tensor:
-    """(16,) bool: every position but the goal's (built on the device, no host-to-device copy)."""
-    return torch.arange(ACTION_TOKENS, device=device) < GOAL_POSITIONS[0]
 
 
 def check_threshold(threshold: float) -> None:
@@ -39,8 +36,9 @@ def autoedit_step(logits: torch.Tensor, tokens: torch.Tensor, threshold: float, 
     choice = choose_tokens(logits, sampling)
     current = torch.log_softmax(logits.float(), dim=-1).gather(-1, tokens[..., None])[..., 0]
     low_confidence = current < (math.log(threshold) if threshold > 0 else float("-inf"))
-    commit = editable_positions(tokens.device) & low_confidence & (choice.tokens != tokens)
-    return StepResult(torch.where(commit, choice.tokens, tokens), commit, choice.log_prob)
+    decided = non_goal_positions(tokens.device) & low_confidence  # the proposal there is the policy's choice
+    commit = decided & (choice.tokens != tokens)
+    return StepResult(torch.where(commit, choice.tokens, tokens), commit, choice.log_prob, decided)
 
 
 def autoedit_steps(k_edit: int, threshold: float, sampling: Sampling) -> list[Step]:

@@ -42,7 +42,7 @@ def draft_step(logits: torch.Tensor, tokens: torch.Tensor, mask_id: int, n_commi
     confidence = choice.confidence.masked_fill(~masked, float("-inf"))
     picked = confidence.topk(n_commit, dim=1).indices
     commit = torch.zeros_like(masked).scatter_(1, picked, True) & masked
-    return StepResult(torch.where(commit, choice.tokens, tokens), commit, choice.log_prob)
+    return StepResult(torch.where(commit, choice.tokens, tokens), commit, choice.log_prob, commit)
 
 
 def draft_steps(s_draft: int, mask_id: int, sampling: Sampling) -> list[Step]:

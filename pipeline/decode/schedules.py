@@ -25,6 +25,7 @@ from pipeline.config import FULL, LITE, DecodeConfig, Schedule
 from pipeline.decode.asd import carry_plan, lite_plan
 from pipeline.decode.plan import plan_cached
 from pipeline.decode.protocol import CachedPlanner
+from pipeline.decode.steps import Rollout
 from pipeline.model.kv import PromptCache
 from pipeline.scene import PLAN_DT, Sample
 from pipeline.tokens import ACTION_TOKENS
@@ -39,6 +40,7 @@ class FramePlans:
     valid: torch.Tensor  # (B, N_g) bool: the slot holds a goal (invalid slots repeat slot 0)
     drafted: torch.Tensor  # (B, N_g, 16) tokens after the drafting steps, before AutoEdit
     final: torch.Tensor  # (B, N_g, 16) tokens after AutoEdit
+    edit_rounds: torch.Tensor  # (B, K) goal 0's tokens rewritten by each AutoEdit round (K: the frame kinds' most)
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,8 @@ class StreamPlanner:
         drafted = torch.zeros(len(samples), n_goals, ACTION_TOKENS, dtype=torch.long, device=device)
         final, valid = torch.zeros_like(drafted), torch.zeros(len(samples), n_goals, dtype=torch.bool, device=device)
         goals_xy = torch.zeros(len(samples), n_goals, 2, device=device)
+        rounds = max(self.cfg.k_edit, self.cfg.lite_k_edit if self.cfg.schedule == Schedule.asd else 0)
+        edit_rounds = torch.zeros(len(samples), rounds, dtype=torch.long, device=device)
         plans_xy: list[torch.Tensor | None] = [None] * len(samples)  # each frame's goal-0 plan, its own ego frame
         full = [i for i, k in enumerate(kinds) if k == FULL]
         if full:
@@ -87,6 +91,8 @@ class StreamPlanner:
             plans = plan_cached(self.planner, cache.select(rows), self.cfg, generator=self.generator)
             drafted[rows], final[rows] = plans.drafted_tokens[:, :, 0], plans.final_tokens[:, :, 0]
             valid[rows], goals_xy[rows] = plans.goals.valid, plans.goals.xy.to(goals_xy.dtype)
+            per_round = rewrites_per_round(plans.rollout)
+            edit_rounds[rows, :per_round.shape[1]] = plans.grid(per_round)[:, 0, 0]
             for i, xy in zip(full, tok.detokenize(final[rows, 0])):
                 plans_xy[i] = xy
         lite = [i for i, k in enumerate(kinds) if k == LITE]
@@ -105,13 +111,20 @@ class StreamPlanner:
             drafted[rows] = rollout.drafted[:, None].expand(-1, n_goals, -1)
             final[rows] = rollout.final[:, None].expand(-1, n_goals, -1)
             valid[rows, 0] = True
+            per_round = rewrites_per_round(rollout)
+            edit_rounds[rows, :per_round.shape[1]] = per_round
             lite_xy = tok.detokenize(rollout.final)
             goals_xy[rows] = lite_xy[:, -1:].expand(-1, n_goals, -1).to(goals_xy.dtype)
             for i, xy in zip(lite, lite_xy):
                 plans_xy[i] = xy
         for s, kind, xy in zip(samples, kinds, plans_xy):  # in frame order: each ego's last frame stays
             self._seen[s.ego_cluster] = _Seen(_step(s), kind, xy)
-        return FramePlans(tuple(kinds), goals_xy, valid, drafted, final)
+        return FramePlans(tuple(kinds), goals_xy, valid, drafted, final, edit_rounds)
+
+
+def rewrites_per_round(rollout: Rollout) -> torch.Tensor:
+    """(R, K) tokens each AutoEdit round of each row rewrote."""
+    return rollout.changed[:, rollout.in_phase("edit")].sum(-1)
 
 
 def full_frames_only(cfg: DecodeConfig) -> DecodeConfig:

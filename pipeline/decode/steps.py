@@ -2,9 +2,10 @@
 of the action block per step, every state kept for the RL rollout (paper eq. 15).
 
 The record holds x^0 ... x^S for each row, each step's phase, which positions changed (the transition
-indicator of eq. 17: unmasking while drafting, rewriting while editing), and log pi_old of each committed
-token under the sampling policy. `replay_log_probs` recomputes those log-probabilities for all steps in one
-pass, with gradients when the caller wants them (the ratio's numerator).
+indicator of eq. 17: unmasking while drafting, rewriting while editing), which positions the policy decided
+(a drafting step: those it unmasked; an AutoEdit round: every position the commit rule put to it, rewritten or
+kept), and log pi_old of each decided token under the sampling policy. `replay_log_probs` recomputes those
+log-probabilities for all steps in one pass, with gradients when the caller wants them (the ratio's numerator).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ PHASES = ("draft", "edit")
 class StepResult(NamedTuple):
     tokens: torch.Tensor  # (R, 16) the state after the step
     committed: torch.Tensor  # (R, 16) bool: positions written this step (each one changes its token)
-    log_prob: torch.Tensor  # (R, 16) log pi of the proposal at every position (kept where committed)
+    log_prob: torch.Tensor  # (R, 16) log pi of the proposal at every position (kept where decided)
+    decided: torch.Tensor  # (R, 16) bool: positions whose token after the step is the policy's choice
 
 
 @dataclass(frozen=True)
@@ -39,7 +41,8 @@ class Rollout:
     states: torch.Tensor  # (R, S + 1, 16) int64: x^0 ... x^S
     phases: tuple[str, ...]  # (S,) each step's phase, one of PHASES
     changed: torch.Tensor  # (R, S, 16) bool: x^(s+1)_p != x^s_p
-    log_probs: torch.Tensor  # (R, S, 16) float32: log pi_old(x^(s+1)_p | x^s) where changed, 0 elsewhere
+    decided: torch.Tensor  # (R, S, 16) bool: x^(s+1)_p was the policy's choice (changed, or kept by an edit round)
+    log_probs: torch.Tensor  # (R, S, 16) float32: log pi_old(x^(s+1)_p | x^s) where decided, 0 elsewhere
     temperature: float  # of the sampling policy the log-probabilities are under
 
     @property
@@ -68,23 +71,24 @@ def run_steps(planner: CachedPlanner, cache: PromptCache, tokens: torch.Tensor, 
     the fan-out once with cache.select). No host sync inside the loop."""
     if not steps:
         raise ValueError("run_steps: expected at least one step")
-    states, changed, log_probs = [tokens], [], []
+    states, changed, decided, log_probs = [tokens], [], [], []
     for step in steps:
         if step.phase not in PHASES:
             raise ValueError(f"step phase '{step.phase}': expected one of {PHASES}")
         result = step.update(planner.action_logits(cache, tokens), tokens)
         changed.append(result.committed)
-        log_probs.append(torch.where(result.committed, result.log_prob, torch.zeros_like(result.log_prob)))
+        decided.append(result.decided)
+        log_probs.append(torch.where(result.decided, result.log_prob, torch.zeros_like(result.log_prob)))
         tokens = result.tokens
         states.append(tokens)
     return Rollout(states=torch.stack(states, dim=1), phases=tuple(s.phase for s in steps),
-                   changed=torch.stack(changed, dim=1), log_probs=torch.stack(log_probs, dim=1),
-                   temperature=float(temperature))
+                   changed=torch.stack(changed, dim=1), decided=torch.stack(decided, dim=1),
+                   log_probs=torch.stack(log_probs, dim=1), temperature=float(temperature))
 
 
 def replay_log_probs(planner: CachedPlanner, cache: PromptCache, rollout: Rollout, rows: torch.Tensor | None = None,
                      temperature: float | None = None) -> torch.Tensor:
-    """log pi(x^(s+1)_p | x^s) for every step and position, (R, S, 16), 0 where nothing changed: all S states
+    """log pi(x^(s+1)_p | x^s) for every step and position, (R, S, 16), 0 where nothing was decided: all S states
     in one action pass. `rows` maps rollout rows to prompt rows of `cache` (None: row r to row r). Runs with
     whatever grad mode the caller is in; with the rollout's own model and temperature it reproduces
     rollout.log_probs."""
@@ -94,4 +98,4 @@ def replay_log_probs(planner: CachedPlanner, cache: PromptCache, rollout: Rollou
     logits = planner.action_logits(cache, inputs, rows.repeat_interleave(s))
     logp = policy_log_probs(logits, rollout.temperature if temperature is None else temperature)
     taken = logp.gather(-1, rollout.states[:, 1:].flatten(0, 1)[..., None])[..., 0].view(r, s, -1)
-    return torch.where(rollout.changed, taken, torch.zeros_like(taken))
+    return torch.where(rollout.decided, taken, torch.zeros_like(taken))

@@ -22,7 +22,7 @@ from pipeline.evaluation.baselines import BASELINES, METRICS
 from pipeline.evaluation.bootstrap import ClusterBootstrap, Interval
 
 SCENES = "scenes.csv"  # the per-scene file the evaluate stage writes into eval.out (pipeline.evaluation.report)
-NUMERIC_EXTRAS = ("goals_valid", "autoedit_tokens")  # its per-scene counts besides the scores
+NUMERIC_EXTRAS = ("goals_valid", "autoedit_tokens", "copy_visible")  # its per-scene counts besides the scores
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from pipeline.decode.plan import Plans, plan_cached
 from pipeline.decode.schedules import StreamPlanner
 from pipeline.evaluation.baselines import BASELINE_LABELS, BASELINES, METRICS, markdown_table, summarise
 from pipeline.evaluation.bootstrap import ClusterBootstrap
+from pipeline.evaluation.editing import copy_rates, edit_outcomes
 from pipeline.evaluation.figures import FigureScene
 from pipeline.evaluation.scoring import CandidateScoring
 from pipeline.model.inputs import inputs_from_samples
@@ -55,6 +56,11 @@ class ScenePlanner:
         inputs = inputs_from_samples(samples, self.planner.spec).to(self.device)
         with torch.no_grad():
             return self.planner.encode_prompt(inputs)
+
+    def expert_tokens(self, samples: Sequence[Sample]) -> torch.Tensor:
+        """(B, 16) the experts' tokens, on the model's device."""
+        xy = torch.from_numpy(np.stack([np.asarray(s.expert)[:, :2] for s in samples]).astype(np.float32))
+        return self.planner.tokenizer.tokenize(xy).tokens.to(self.device)
 
     def plan(self, cache, cfg: DecodeConfig) -> Plans:
         return plan_cached(self.planner, cache, cfg, generator=self.generator)
@@ -96,6 +102,8 @@ class Evaluation:
     rows: list[dict[str, dict[str, float]]] = field(default_factory=list)  # per scene: method -> metric -> value
     goals_valid: list[int] = field(default_factory=list)  # per scene: goals that survived NMS
     edited_tokens: list[int] = field(default_factory=list)  # per scene: goal-0 tokens AutoEdit changed
+    edit_rounds: list[list[int]] = field(default_factory=list)  # per scene: those tokens, round by round
+    copy_visible: list[float] = field(default_factory=list)  # per scene: the copy rate (pipeline.evaluation.editing)
     frames: list[str] = field(default_factory=list)  # per scene: the frame's kind under decode.schedule
     goal_figures: list[FigureScene] = field(default_factory=list)  # the widest PDMS spread over goals
     edit_figures: list[FigureScene] = field(default_factory=list)  # the largest PDMS change by AutoEdit
@@ -116,6 +124,12 @@ class Evaluation:
         out["goals_valid_mean"] = float(np.mean(self.goals_valid))
         out["autoedit_changed_scenes"] = float(np.mean(np.asarray(self.edited_tokens) > 0))
         out["autoedit_tokens_mean"] = float(np.mean(self.edited_tokens))
+        rounds = np.asarray(self.edit_rounds, dtype=np.float64).reshape(len(self.edit_rounds), -1)
+        out["autoedit_tokens_per_round"] = ({str(k + 1): float(v) for k, v in enumerate(rounds.mean(axis=0))}
+                                            if len(rounds) else {})
+        pdms = {m: np.asarray([r[m]["pdms"] for r in self.rows]) for m in ("draft", "autoedit")}
+        out.update({f"autoedit_{k}_scenes": v for k, v in edit_outcomes(pdms["draft"], pdms["autoedit"]).items()})
+        out["copy_rate_visible"] = float(np.mean(self.copy_visible))
         out["frames"] = {kind: self.frames.count(kind) for kind in FRAME_KINDS}
         lite = [row for row, kind in zip(self.rows, self.frames) if kind == LITE]
         if lite:  # decode.schedule=asd: the planner rows on the frames that carried a plan
@@ -134,9 +148,10 @@ class Evaluation:
         AutoEdit changed."""
         return [{"key": key, "group": group, "frame": frame,
                  **{f"{method}.{m}": per[m] for method, per in row.items() for m in METRICS},
-                 "goals_valid": goals, "autoedit_tokens": edited}
-                for key, group, frame, row, goals, edited in zip(self.keys, self.groups, self.frames, self.rows,
-                                                                 self.goals_valid, self.edited_tokens)]
+                 "goals_valid": goals, "autoedit_tokens": edited, "copy_visible": round(copy, 6)}
+                for key, group, frame, row, goals, edited, copy in zip(self.keys, self.groups, self.frames, self.rows,
+                                                                       self.goals_valid, self.edited_tokens,
+                                                                       self.copy_visible)]
 
 
 def pick(scores: dict[str, np.ndarray], i: int, j: int) -> dict[str, float]:
@@ -154,13 +169,17 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
     result = Evaluation(best_of=g)
     goal_top, edit_top = _TopScenes(ev.figures), _TopScenes(ev.figures)
     nb = len(BASELINES)
+    probe = torch.Generator(runner.device).manual_seed(ev.seed)  # the copy-rate masks: the same in every run
     with CandidateScoring(cfg.pdms) as scoring:
         for batch in batched(samples, ev.batch_size):
-            plans = stream.plan(batch, runner.encode(batch))
+            cache = runner.encode(batch)
+            plans = stream.plan(batch, cache)
             drafted, final = plans.drafted, plans.final  # (B, G, 16)
             drafts, finals = runner.poses(drafted), runner.poses(final)
             valid, goals_xy = plans.valid.cpu().numpy(), plans.goals_xy.cpu().numpy()
             edited = (drafted[:, 0] != final[:, 0]).sum(-1).cpu().numpy()
+            rounds = plans.edit_rounds.cpu().numpy()
+            copies = copy_rates(planner, cache, runner.expert_tokens(batch), probe).cpu().numpy()
             scores = scoring.score(batch, np.concatenate([drafts, finals], axis=1), baselines=True)
             for i, sample in enumerate(batch):
                 pdms_draft, pdms_final = scores["pdms"][i, nb:nb + g], scores["pdms"][i, nb + g:]
@@ -173,6 +192,8 @@ def evaluate(planner: Planner, samples: Iterable[Sample], cfg: Config,
                 result.groups.append(group)
                 result.goals_valid.append(int(valid[i].sum()))
                 result.edited_tokens.append(int(edited[i]))
+                result.edit_rounds.append([int(v) for v in rounds[i]])
+                result.copy_visible.append(float(copies[i]))
                 result.frames.append(plans.kinds[i])
 
                 def figure(i=i, sample=sample, pdms_draft=pdms_draft, pdms_final=pdms_final) -> FigureScene:
@@ -193,11 +214,21 @@ def difference_key(method: str, baseline: str) -> str:
     return f"{method}_vs_{baseline}"
 
 
+def autoedit_line(summary: dict) -> str:
+    """What AutoEdit did (pipeline.evaluation.editing), as a sentence under the table."""
+    rounds = ", ".join(f"{v:.2f}" for v in summary["autoedit_tokens_per_round"].values()) or "none"
+    return (f"\nAutoEdit (goal 0): {summary['autoedit_tokens_mean']:.2f} tokens rewritten per scene (per round: "
+            f"{rounds}), {100 * summary['autoedit_changed_scenes']:.0f}% of scenes edited; PDMS better on "
+            f"{100 * summary['autoedit_better_scenes']:.0f}%, worse on {100 * summary['autoedit_worse_scenes']:.0f}%, "
+            f"unchanged on {100 * summary['autoedit_unchanged_scenes']:.0f}% of scenes; copy rate at visible "
+            f"positions {100 * summary['copy_rate_visible']:.0f}%.\n")
+
+
 def table(summary: dict, label: str, best_of: int) -> str:
     """The NAVSIM-style table; below it, when the summary has them, the planner rows on the lite frames of an asd
     run and the PDMS differences to each baseline."""
     labels = method_labels(label, best_of)
-    text = markdown_table(summary, labels)
+    text = markdown_table(summary, labels) + autoedit_line(summary)
     planners = [m for m in labels if m not in BASELINES]
     if "lite_frames" in summary:
         frames = summary["frames"]

@@ -5,7 +5,7 @@ from the cells' evaluations (the `report` stage).
     scores = {r.key: read_row(r) for r in rows}      # each row's scenes, averaged over its seeds
     tables = build_tables(cfg.grid, scores, resamples=2000)
 
-A row is one training regime (an SFT variant, or RL with one credit form) over every seed. Its per-scene
+A row is one training regime (an SFT variant, or RL of one variant with one credit form) over every seed. Its per-scene
 scores are the mean over seeds, so a paired difference between two rows compares the same scenes under the
 same seeds, and its 95% interval is the cluster bootstrap over egos of pipeline.evaluation.bootstrap.
 """
@@ -22,16 +22,30 @@ from pipeline.config import GridConfig
 from pipeline.evaluation.baselines import METRIC_LABELS, METRICS
 from pipeline.evaluation.bootstrap import ClusterBootstrap
 from pipeline.evaluation.compare import SceneScores, aligned, read_scenes
+from pipeline.evaluation.editing import edit_outcomes
 
 SFT, RL = "sft", "rl"
 DRAFT, AUTOEDIT = "draft", "autoedit"
 # How the paper's tables name the grid's levels; a level without an entry is shown by its name.
 LABELS = {"dlm": "DLM", "dacf": "+ DACF", "sap": "+ SAP", "composed": "composed credit",
-          "draft": "drafting-only credit"}
+          "draft": "drafting-only credit", "changed": "composed credit, rewrites only (eq. 17)",
+          "paper": "paper's form", "masked": "+ L_DLM on masked positions", "cleangoal": "+ SAP with the clean goal",
+          "scatter": "+ token scatter", "selfpairs": "+ self-correction pairs"}
+
+
+def rl_level(variant: str, credit: str) -> str:
+    """An RL cell's level: the SFT variant it tunes and its credit form."""
+    return f"{variant}-{credit}"
+
+
+def rl_levels(grid: GridConfig) -> list[str]:
+    """Every RL cell's level, variant-major in grid.rl_from's order, then credit."""
+    return [rl_level(v, c) for v in grid.rl_from for c in grid.credits]
 
 
 def checkpoint_dir(grid: GridConfig, kind: str, level: str, seed: int) -> Path:
-    """Where cell (kind, level, seed) trains: grid.out/sft/<variant>-s<seed> or grid.out/rl/<credit>-s<seed>."""
+    """Where cell (kind, level, seed) trains: grid.out/sft/<variant>-s<seed> or grid.out/rl/<variant>-<credit>-s<seed>
+    (the level of rl_level)."""
     return Path(grid.out) / kind / f"{level}-s{seed}"
 
 
@@ -41,26 +55,33 @@ def evaluation_dir(grid: GridConfig, kind: str, level: str, seed: int) -> Path:
 
 
 def final_checkpoint(grid: GridConfig) -> Path:
-    """The grid's last training regime: RL of grid.rl_from with the reference credit form, the first seed."""
-    return checkpoint_dir(grid, RL, grid.credits[0], grid.seeds[0]) / "last.ckpt"
+    """The grid's last training regime: RL of the first grid.rl_from variant with the reference credit form, the
+    first seed."""
+    return checkpoint_dir(grid, RL, rl_level(grid.rl_from[0], grid.credits[0]), grid.seeds[0]) / "last.ckpt"
 
 
 @dataclass(frozen=True)
 class Row:
-    key: str  # "sft-dlm", "rl-composed", ...
+    key: str  # "sft-dlm", "rl-sap-composed", ...
     label: str
     evaluations: tuple[Path, ...]  # one eval.out per seed
     seeds: tuple[int, ...]
 
 
+def rl_label(grid: GridConfig, variant: str, credit: str) -> str:
+    """'+ RL (composed credit)', with the variant it tunes named first where RL tunes more than one."""
+    label = f"+ RL ({LABELS.get(credit, credit)})"
+    return label if len(grid.rl_from) == 1 else f"{LABELS.get(variant, variant)} {label}"
+
+
 def table_rows(grid: GridConfig) -> list[Row]:
-    """Every SFT variant in order, then RL with each credit form."""
+    """Every SFT variant in order, then RL of each rl_from variant with each credit form."""
     def row(kind: str, level: str, label: str) -> Row:
         return Row(f"{kind}-{level}", label, tuple(evaluation_dir(grid, kind, level, s) for s in grid.seeds),
                    tuple(grid.seeds))
 
     return ([row(SFT, v, LABELS.get(v, v)) for v in grid.variants]
-            + [row(RL, c, f"+ RL ({LABELS.get(c, c)})") for c in grid.credits])
+            + [row(RL, rl_level(v, c), rl_label(grid, v, c)) for v in grid.rl_from for c in grid.credits])
 
 
 @dataclass(frozen=True)
@@ -71,6 +92,7 @@ class RowScores:
     columns: dict[str, np.ndarray]  # "<method>.<metric>" -> per scene, the mean over seeds (fractions)
     seed_means: dict[str, list[float]]  # method -> each seed's mean PDMS x100
     edited_tokens: np.ndarray  # per scene, the mean over seeds of the tokens AutoEdit rewrote
+    copy_visible: np.ndarray | None  # per scene, the mean over seeds of the copy rate (None: not evaluated)
 
     def mean(self, method: str, metric: str = "pdms") -> float:
         return 100.0 * float(self.columns[f"{method}.{metric}"].mean())
@@ -93,7 +115,10 @@ def read_row(row: Row) -> RowScores:
     methods = [m for m in first.methods if f"{m}.pdms" in columns]
     seed_means = {m: [100.0 * float(run.columns[f"{m}.pdms"].mean()) for run in runs] for m in methods}
     edited = np.mean([_edited(run)[i] for run, i in zip(runs, order)], axis=0)
-    return RowScores(row, first.keys, first.groups, columns, seed_means, edited)
+    copies = None
+    if all("copy_visible" in run.extra for run in runs):
+        copies = np.mean([run.extra["copy_visible"][i] for run, i in zip(runs, order)], axis=0)
+    return RowScores(row, first.keys, first.groups, columns, seed_means, edited, copies)
 
 
 def _paired(a: RowScores, b: RowScores, method_a: str, method_b: str, bootstrap: ClusterBootstrap) -> dict:
@@ -111,7 +136,8 @@ def _in_order_of(reference: RowScores, scores: RowScores) -> RowScores:
     """`scores` with its scenes in reference's order, after checking both evaluated the same scenes."""
     index = aligned(_as_scenes(reference), _as_scenes(scores))
     return RowScores(scores.row, reference.keys, reference.groups, {c: v[index] for c, v in scores.columns.items()},
-                     scores.seed_means, scores.edited_tokens[index])
+                     scores.seed_means, scores.edited_tokens[index],
+                     None if scores.copy_visible is None else scores.copy_visible[index])
 
 
 def _spread(values: Sequence[float]) -> float | None:
@@ -170,29 +196,46 @@ def components_table(chain: list[RowScores], bootstrap: ClusterBootstrap) -> Tab
                  _markdown(header, lines))
 
 
-def autoedit_table(chain: list[RowScores], bootstrap: ClusterBootstrap) -> Table:
-    """Table 1: each training regime's draft and its plan after AutoEdit, the paired gain, how much was edited."""
+def autoedit_table(regimes: list[RowScores], bootstrap: ClusterBootstrap) -> Table:
+    """Table 1: each training regime's draft and its plan after AutoEdit, the paired gain, how much was edited,
+    on how many scenes editing raised / lowered the (seed-mean) PDMS, and the copy rate at visible positions."""
     rows, lines = [], []
-    for s in chain:
+    for s in regimes:
         gain = _paired(s, s, DRAFT, AUTOEDIT, bootstrap)
         draft, edited = s.mean(DRAFT), s.mean(AUTOEDIT)
         tokens = float(s.edited_tokens.mean())
         share = float((s.edited_tokens > 0).mean())
+        outcome = edit_outcomes(s.columns[f"{DRAFT}.pdms"], s.columns[f"{AUTOEDIT}.pdms"])
+        copy = None if s.copy_visible is None else float(s.copy_visible.mean())
         rows.append({"key": s.row.key, "row": s.row.label, "draft_pdms": round(draft, 4),
                      "autoedit_pdms": round(edited, 4), **_delta_columns("autoedit_gain", gain),
-                     "autoedit_tokens_mean": round(tokens, 4),
-                     "scenes_edited": round(share, 4), "autoedit_seed_sd": _round(_spread(s.seed_means[AUTOEDIT]))})
+                     "autoedit_tokens_mean": round(tokens, 4), "scenes_edited": round(share, 4),
+                     **{f"scenes_{k}": round(v, 4) for k, v in outcome.items()}, "copy_rate_visible": _round(copy),
+                     "autoedit_seed_sd": _round(_spread(s.seed_means[AUTOEDIT]))})
         lines.append([s.row.label, f"{draft:.1f}", f"{edited:.1f}", _fmt_delta(gain), f"{tokens:.2f}",
-                      f"{100 * share:.0f}%"])
+                      f"{100 * share:.0f}%", f"{100 * outcome['better']:.0f}% / {100 * outcome['worse']:.0f}%",
+                      "–" if copy is None else f"{100 * copy:.0f}%"])
     header = ["Training", "Draft PDMS", "+ AutoEdit PDMS", "AutoEdit gain [95% CI]", "Tokens rewritten / scene",
-              "Scenes edited"]
+              "Scenes edited", "Scenes better / worse", "Copy rate (visible)"]
     return Table("table1_autoedit", "Table 1: AutoEdit gain across training regimes", rows, _markdown(header, lines))
 
 
-def credit_table(credits: list[RowScores], bootstrap: ClusterBootstrap) -> Table:
-    """The credit ablation (section 4.4): every credit form against the first (composed), draft and + AutoEdit."""
-    reference = credits[0]
+def credit_table(groups: list[list[RowScores]], bootstrap: ClusterBootstrap) -> Table:
+    """The credit ablation (section 4.4): per RL-tuned variant, every credit form against its first (composed),
+    draft and + AutoEdit."""
+    reference_label = groups[0][0].row.label
     rows, lines = [], []
+    for credits in groups:
+        reference = credits[0]
+        _credit_rows(credits, reference, bootstrap, rows, lines)
+    header = ["RL credit", "Draft PDMS ± seed sd", f"Δ vs {reference_label}", "+ AutoEdit PDMS ± seed sd",
+              f"Δ vs {reference_label}", "AutoEdit gain [95% CI]"]
+    return Table("credit_ablation", "Credit ablation: composed vs drafting-only credit", rows,
+                 _markdown(header, lines))
+
+
+def _credit_rows(credits: list[RowScores], reference: RowScores, bootstrap: ClusterBootstrap, rows: list[dict],
+                 lines: list[list[str]]) -> None:
     for s in credits:
         cells, row = [s.row.label], {"key": s.row.key, "row": s.row.label}
         for method in (DRAFT, AUTOEDIT):
@@ -206,10 +249,6 @@ def credit_table(credits: list[RowScores], bootstrap: ClusterBootstrap) -> Table
         cells.append(_fmt_delta(gain))
         rows.append(row)
         lines.append(cells)
-    header = ["RL credit", "Draft PDMS ± seed sd", f"Δ vs {reference.row.label}", "+ AutoEdit PDMS ± seed sd",
-              f"Δ vs {reference.row.label}", "AutoEdit gain [95% CI]"]
-    return Table("credit_ablation", "Credit ablation: composed vs drafting-only credit", rows,
-                 _markdown(header, lines))
 
 
 def build_tables(grid: GridConfig, scores: dict[str, RowScores], resamples: int, seed: int = 0) -> list[Table]:
@@ -217,7 +256,9 @@ def build_tables(grid: GridConfig, scores: dict[str, RowScores], resamples: int,
     reference = scores[f"{SFT}-{grid.variants[0]}"]
     scores = {key: _in_order_of(reference, s) for key, s in scores.items()}
     variants = [scores[f"{SFT}-{v}"] for v in grid.variants]
-    credits = [scores[f"{RL}-{c}"] for c in grid.credits]
-    chain = variants + [credits[0]]  # DLM -> + DACF -> + SAP -> + RL, as the paper's Table 3
+    tuned = [[scores[f"{RL}-{rl_level(v, c)}"] for c in grid.credits] for v in grid.rl_from]
+    chain = variants + [tuned[0][0]]  # DLM -> + DACF -> + SAP -> + RL, as the paper's Table 3
     bootstrap = ClusterBootstrap(reference.groups, resamples, seed)
-    return [components_table(chain, bootstrap), autoedit_table(chain, bootstrap), credit_table(credits, bootstrap)]
+    regimes = variants + [credits[0] for credits in tuned]  # Table 1: every SFT variant, and each one RL tuned
+    return [components_table(chain, bootstrap), autoedit_table(regimes, bootstrap),
+            credit_table(tuned, bootstrap)]

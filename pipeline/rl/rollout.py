@@ -6,6 +6,10 @@ all sampled at rl.temperature. The decoder's record holds every state x^0 ... x^
 phase, the changed positions and log pi_old of every committed token; rows are scene-major, then goal, then
 draft, so scene b's group is rows [b * G, (b + 1) * G).
 
+An AutoEdit round's decisions are its low-confidence non-goal positions (the commit rule of the evaluation): its
+sampled proposal there either rewrites the token or keeps it, and with rl.edit_credit=decisions both are
+credited (pipeline.decode.autoedit).
+
 The decoder's x^0 already holds the goal tokens. With rl.credit_goal the decision becomes transition 0 of what
 the objective credits: from the fully masked block (the state the goal posterior is read from) to x^0, changing
 the two goal positions, with log pi(goal) = log pi_T(x8) + log pi_T(y8) of that pass at the rollout temperature.
@@ -25,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.config import Config, DecodeConfig, Schedule
+from pipeline.config import Config, DecodeConfig, EditCredit, Schedule
 from pipeline.decode.plan import Plans, plan
 from pipeline.decode.policy import policy_log_probs
 from pipeline.decode.steps import Rollout, replay_log_probs
@@ -65,15 +69,20 @@ class Rollouts:
         """One (scene, its G candidates) entry per scene, for a RewardPool."""
         return list(zip(self.samples, self.final_poses(planner)))
 
-    def transitions(self, credit_goal: bool) -> tuple[torch.Tensor, tuple[str, ...]]:
-        """What the objective credits: (changed (R, S', 16), phases (S',)), the decoder's steps preceded, with
-        credit_goal, by the goal step (its two goal positions changed)."""
+    def transitions(self, credit_goal: bool, edit_credit: EditCredit = EditCredit.changed
+                    ) -> tuple[torch.Tensor, tuple[str, ...]]:
+        """What the objective credits: (indicator (R, S', 16), phases (S',)), the decoder's steps preceded, with
+        credit_goal, by the goal step (its two goal positions changed). A drafting step's indicator is the
+        positions it unmasked; an AutoEdit round's, those it rewrote (edit_credit=changed, eq. 17) or every
+        decision of its commit rule, rewritten or kept (decisions): the greedy editor's choice at inference is
+        between the two, and crediting only rewrites never rewards keeping a token nor blames it."""
         record = self.record
+        steps = record.decided if edit_credit == EditCredit.decisions else record.changed
         if not credit_goal:
-            return record.changed, record.phases
-        goal = torch.zeros_like(record.changed[:, :1])
+            return steps, record.phases
+        goal = torch.zeros_like(steps[:, :1])
         goal[..., list(GOAL_POSITIONS)] = True
-        return torch.cat([goal, record.changed], dim=1), (GOAL_PHASE, *record.phases)
+        return torch.cat([goal, steps], dim=1), (GOAL_PHASE, *record.phases)
 
     def edit_tokens(self) -> torch.Tensor:
         """(R,) tokens each rollout's AutoEdit rounds rewrote (counting a position once per round)."""

@@ -57,6 +57,7 @@ from pipeline.model.checkpoint import load_planner, read_checkpoint
 from pipeline.model.planner import Planner
 from pipeline.rl.objective import (
     GOAL_PHASE,
+    TRANSITION_PHASES,
     clipped_objective,
     credited_transitions,
     goal_conditioned_advantages,
@@ -70,10 +71,11 @@ RL_STATE = "rl_state"
 CHECKPOINT = "last.ckpt"
 # Settings that decide what a step computes: a resumed run must share them (rl.steps may grow).
 RESUME_KEYS = ("data.out", "decode", "rl.n_goals", "rl.drafts_per_goal", "rl.temperature", "rl.scenes_per_step",
-               "rl.seed", "rl.shuffle_buffer", "rl.credit_edit", "rl.credit_goal", "rl.baseline", "rl.clip_eps",
-               "rl.lambda_kl", "rl.inner_steps", "rl.lr", "rl.weight_decay", "rl.grad_clip")
+               "rl.seed", "rl.shuffle_buffer", "rl.credit_edit", "rl.credit_goal", "rl.edit_credit", "rl.baseline",
+               "rl.clip_eps", "rl.lambda_kl", "rl.inner_steps", "rl.lr", "rl.weight_decay", "rl.grad_clip")
 BASELINES = ("group", "goal")
-CURVE_COLUMNS = ("step", "reward_mean", "reward_group_std", "kl", "clip_fraction", "edit_tokens")
+CURVE_COLUMNS = ("step", "reward_mean", "reward_group_std", "kl", "clip_fraction", "edit_tokens",
+                 "credit_share_edit")
 
 
 class RewardSource(Protocol):
@@ -128,8 +130,8 @@ def rl_step(policy: Planner, reference: Planner | None, optimizer: torch.optim.O
 
     record = rollouts.record
     reward = torch.as_tensor(scores["pdms"], dtype=torch.float32, device=record.states.device)
-    changed, phases = rollouts.transitions(rl.credit_goal)
-    credit = credited_transitions(changed, phases, rl.credit_edit)
+    indicator, phases = rollouts.transitions(rl.credit_goal, rl.edit_credit)
+    credit = credited_transitions(indicator, phases, rl.credit_edit)
     advantages = transition_advantages(reward, rollouts, phases, rl.baseline)
     inner = optimise(policy, optimizer, rollouts, advantages, credit, ref_log_prob, cfg)
     t4 = time.perf_counter()
@@ -152,6 +154,9 @@ def rl_step(policy: Planner, reference: Planner | None, optimizer: torch.optim.O
         "grad_norm": float(np.mean([t["grad_norm"] for t in inner])),
         "credited_tokens": inner[0]["credited"] / record.states.shape[0],
         "edit_tokens": float(rollouts.edit_tokens().float().mean()),
+        "edit_decisions": float(rollouts.record.decided[:, rollouts.record.in_phase("edit")].sum((1, 2))
+                                .float().mean()),
+        **{f"credit_share_{phase}": share for phase, share in credit_shares(advantages, credit, phases).items()},
         "goals_valid": float(rollouts.plans.goals.valid.float().sum(1).mean()),
         "replay_error": inner[0]["replay_error"],
         "time_rollout_s": t1 - t0,
@@ -162,6 +167,17 @@ def rl_step(policy: Planner, reference: Planner | None, optimizer: torch.optim.O
     }
     metrics["reward_wait_share"] = metrics["time_reward_wait_s"] / metrics["time_step_s"]
     return metrics
+
+
+def credit_shares(advantages: torch.Tensor, credit: torch.Tensor, phases: tuple[str, ...]) -> dict[str, float]:
+    """Each transition phase's share of the advantage-weighted credit: sum of |A| over its credited tokens over
+    the sum over all (0 for every phase when nothing is credited). Where the editor's share is near 0, RL
+    cannot change what AutoEdit does."""
+    adv = advantages if advantages.ndim == 2 else advantages[:, None].expand(credit.shape[:2])
+    weight = (credit.sum(-1) * adv.abs()).sum(0)  # (S',)
+    total = float(weight.sum())
+    return {phase: (float(weight[[p == phase for p in phases]].sum()) / total if total > 0 else 0.0)
+            for phase in TRANSITION_PHASES}
 
 
 def transition_advantages(reward: torch.Tensor, rollouts: Rollouts, phases: tuple[str, ...],
@@ -205,13 +221,23 @@ def optimise(policy: Planner, optimizer: torch.optim.Optimizer, rollouts: Rollou
 # --- test-split evaluation -----------------------------------------------------------------------------------
 
 
-def test_split_pdms(planner: Planner, cfg: Config) -> dict:
-    """The evaluation stage's summary (means x100 per method) on the first rl.eval_samples test scenes (0: all),
-    greedy decode with eval.best_of goals, no figures."""
+TEST_DECODES = ("greedy", "sampled")  # how the policy is scored on the test scenes before and after
+
+
+def test_split_pdms(planner: Planner, cfg: Config) -> dict[str, dict]:
+    """The evaluation stage's summary (means x100 per method) on the first rl.eval_samples test scenes (0: all)
+    with eval.best_of goals, no figures: greedy, and with rl.eval_sampled also sampled at rl.temperature (what
+    the rollouts drew from; eval.seed seeds it). -> decode -> summary."""
     n = cfg.rl.eval_samples
-    samples = itertools.islice(shards.read_samples(cfg.data.out, "test"), n or None)
-    eval_cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, figures=0))
-    return evaluate(planner, samples, eval_cfg).summary()
+    out = {}
+    for decode in TEST_DECODES[:1 + cfg.rl.eval_sampled]:
+        samples = itertools.islice(shards.read_samples(cfg.data.out, "test"), n or None)
+        sampled = decode == "sampled"
+        decoding = dataclasses.replace(cfg.decode, greedy=not sampled,
+                                       temperature=cfg.rl.temperature if sampled else cfg.decode.temperature)
+        eval_cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, figures=0), decode=decoding)
+        out[decode] = evaluate(planner, samples, eval_cfg).summary()
+    return out
 
 
 # --- checkpoints -----------------------------------------------------------------------------------------------
@@ -291,7 +317,8 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
         tags = {"checkpoint": str(sft_path), "data": cfg.data.out, **({"resumed_from": str(resume)} if resume else {})}
         with start_run(cfg, "rl", tags=tags), concurrent.futures.ThreadPoolExecutor(1, "rewards") as background:
             test_before = state.get("test_before") or test_split_pdms(policy, cfg)
-            mlflow.log_metrics(metric_names(test_before, "rl/before"), step=0)
+            for decode, summary in test_before.items():
+                mlflow.log_metrics(metric_names(summary, test_metric_prefix("before", decode)), step=0)
 
             def save(step: int) -> None:
                 save_checkpoint(out / CHECKPOINT, policy, optimizer, config,
@@ -313,7 +340,8 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
             if start == rl.steps:  # nothing left to run: the checkpoint stays what it was
                 save(start)
             test_after = test_split_pdms(policy, cfg)
-            mlflow.log_metrics(metric_names(test_after, "rl/after"), step=rl.steps)
+            for decode, summary in test_after.items():
+                mlflow.log_metrics(metric_names(summary, test_metric_prefix("after", decode)), step=rl.steps)
             summary = run_summary(cfg, history, test_before, test_after)
             atomic_write_json(out / "metrics.json", summary)
             write_curve(out / "steps.csv", history)
@@ -323,6 +351,15 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
         if rewards is None:
             pool.close()
     return summary
+
+
+def test_name(when: str, decode: str) -> str:
+    """before / after for greedy decoding (the names the greedy scores always had), before_sampled / ..."""
+    return when if decode == TEST_DECODES[0] else f"{when}_{decode}"
+
+
+def test_metric_prefix(when: str, decode: str) -> str:
+    return f"rl/{test_name(when, decode)}"
 
 
 def run_summary(cfg: Config, history: list[dict], before: dict, after: dict) -> dict:
@@ -340,9 +377,9 @@ def run_summary(cfg: Config, history: list[dict], before: dict, after: dict) -> 
         "clip_fraction_mean": mean("clip_fraction", history),
         "rollouts_per_s": len(history) * rl.scenes_per_step * group / step_s if step_s else math.nan,
         "reward_wait_share": sum(h["time_reward_wait_s"] for h in history) / step_s if step_s else math.nan,
-        "test_samples": after["samples"],
-        "test_before": {k: v for k, v in before.items() if isinstance(v, dict)},
-        "test_after": {k: v for k, v in after.items() if isinstance(v, dict)},
+        "test_samples": after[TEST_DECODES[0]]["samples"],
+        **{f"test_{test_name(when, decode)}": {k: v for k, v in summary.items() if isinstance(v, dict)}
+           for when, results in (("before", before), ("after", after)) for decode, summary in results.items()},
     }
 
 

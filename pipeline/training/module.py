@@ -26,7 +26,7 @@ from pipeline.tokens import ACTION_TOKENS
 from pipeline.training.batches import Batch
 from pipeline.training.schedule import warmup_cosine
 
-_ACCURACIES = {"dlm": "dlm_acc", "sap": "sap_acc"}  # a term -> the token accuracy of its block
+_ACCURACIES = {"dlm": "dlm_acc", "sap": "sap_acc", "self": "self_acc"}  # a term -> the token accuracy of its block
 _ONE_SHOT = ("token_acc", "ade_m", "fde_m", "expert_clamped")
 _STREAMS = {"train": 0, "dropout": 1, "val": 2}
 
