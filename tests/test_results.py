@@ -52,7 +52,7 @@ def test_the_stage_renders_the_headline_and_the_grid_section_with_their_provenan
     assert text.startswith("# Front\n\n## Results\n\n") and text.endswith(f"{END}\n\nmore text\n")
     body = text.split(BEGIN)[1].split(END)[0]
     assert "| RL draft | 59.6 |" in body and "211 test scenes" in body
-    assert "`outputs/grid/rl/composed-s0/last.ckpt`" in body
+    assert "`outputs/grid/rl/sap-composed-s0/last.ckpt`" in body
     assert json.loads((data / "manifest.json").read_text())["content_hash"][:12] in body
     section = page.read_text().split("<!-- results:default:begin -->")[1]
     assert section.startswith("\n## Grid `default`\n\nCode `abc`.\n\n### Table 3")

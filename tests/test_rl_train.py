@@ -89,6 +89,41 @@ def test_rollouts_are_groups_of_composed_draft_and_edit_transitions(world):
         assert torch.allclose(transition_log_probs(planner, rollouts), record.log_probs, atol=1e-5)
 
 
+def test_edit_credit_on_decisions_credits_kept_tokens_of_the_edit_rounds_too(world):
+    cfg = run_cfg(world, "unused", "rl.temperature=0.7")
+    planner, _ = load_planner(cfg.rl.checkpoint)
+    samples = list(itertools.islice(rl_train.train_scenes(cfg.data.out, 0, 4), 2))
+    rollouts = sample_rollouts(planner, samples, cfg, torch.Generator().manual_seed(0))
+    record = rollouts.record
+    changed, phases = rollouts.transitions(credit_goal=True, edit_credit="changed")
+    decided, same_phases = rollouts.transitions(credit_goal=True, edit_credit="decisions")
+    assert phases == same_phases and phases[0] == "goal"
+    edit = torch.tensor([p == "edit" for p in phases])
+    assert torch.equal(changed[:, ~edit], decided[:, ~edit])  # the goal and drafting steps alike
+    assert torch.equal(changed[:, edit], record.changed[:, record.in_phase("edit")])
+    kept = decided[:, edit] & ~changed[:, edit]
+    assert kept.any() and not (decided[:, edit] < changed[:, edit]).any()  # a superset: rewrites and keeps
+    # a kept decision's recorded log-probability is the policy's for the token it kept, and replays to it
+    with torch.no_grad():
+        replayed = transition_log_probs(planner, rollouts)
+    assert torch.allclose(replayed, record.log_probs, atol=1e-5)
+    assert (record.log_probs[:, record.in_phase("edit")][kept] < 0).all()
+
+
+def test_credit_shares_weigh_each_phase_by_its_credited_tokens_and_advantages():
+    credit = torch.zeros(2, 3, 16, dtype=torch.bool)
+    credit[:, 0, 14:] = True  # goal: 2 tokens per row
+    credit[0, 1, :4] = True  # draft: 4 tokens in row 0
+    credit[1, 2, :2] = True  # edit: 2 tokens in row 1
+    advantages = torch.tensor([[1.0, 0.5, 9.0], [-1.0, 3.0, -2.0]])
+    shares = rl_train.credit_shares(advantages, credit, ("goal", "draft", "edit"))
+    total = 2 * 1 + 2 * 1 + 4 * 0.5 + 2 * 2  # sum of |A| over credited tokens
+    assert shares == pytest.approx({"goal": 4 / total, "draft": 2 / total, "edit": 4 / total})
+    per_rollout = rl_train.credit_shares(torch.tensor([2.0, -2.0]), credit, ("goal", "draft", "edit"))
+    assert per_rollout == pytest.approx({"goal": 0.4, "draft": 0.4, "edit": 0.2})  # |A| alike: token counts
+    assert rl_train.credit_shares(torch.zeros(2, 3), credit, ("goal", "draft", "edit"))["edit"] == 0.0
+
+
 def test_goal_baseline_scores_the_goal_against_the_scene_and_later_steps_against_their_goal(world):
     cfg = run_cfg(world, "unused")
     planner, _ = load_planner(cfg.rl.checkpoint)
@@ -124,6 +159,8 @@ def test_short_run_resumes_to_the_uninterrupted_run_and_loads_as_a_planner(world
         torch.equal(p, q) for p, q in zip(sft.state_dict().values(), rl.state_dict().values()))
     assert whole["steps"] == 3 and whole["rollouts"] == 3 * 2 * 4
     assert set(whole["test_after"]) >= {"draft", "autoedit", "best_of_2", "pdm_closed"}
+    assert set(whole["test_after_sampled"]) >= {"draft", "autoedit"}  # rl.eval_sampled: also at rl.temperature
+    assert whole["test_after_sampled"] != whole["test_after"]
     lines = (root / "whole" / "steps.csv").read_text().splitlines()
     assert lines[0].startswith("step,reward_mean") and len(lines) == 4
 
@@ -145,6 +182,8 @@ def test_first_step_matches_a_manual_reconstruction_and_logs_to_mlflow(world):
     expected = np.concatenate([r["pdms"] for r in ToyRewards().score(rollouts.reward_batch(planner))])
     assert history[0]["reward_mean"] == pytest.approx(expected.mean(), rel=1e-12)
     assert history[0]["kl"] == 0.0 and history[0]["ratio_max"] == 1.0 and history[0]["clip_fraction"] == 0.0
+    assert sum(history[0][f"credit_share_{p}"] for p in ("goal", "draft", "edit")) == pytest.approx(1.0)
+    assert history[0]["edit_decisions"] >= history[0]["edit_tokens"]
     assert summary["steps"] == 1
 
     mlflow.set_tracking_uri(cfg.tracking.tracking_uri)
@@ -152,7 +191,8 @@ def test_first_step_matches_a_manual_reconstruction_and_logs_to_mlflow(world):
                              order_by=["start_time DESC"])[0]
     assert run.data.tags["stage"] == "rl"
     for key in ("rl/reward_mean", "rl/reward_std", "rl/kl", "rl/clip_fraction", "rl/reward_wait_share",
-                "rl/before/draft/pdms", "rl/after/autoedit/pdms"):
+                "rl/before/draft/pdms", "rl/after/autoedit/pdms", "rl/after_sampled/autoedit/pdms",
+                "rl/credit_share_edit", "rl/edit_decisions", "rl/after/copy_rate_visible"):
         assert key in run.data.metrics, key
     assert run.data.params["rl.credit_edit"] == "True"
 

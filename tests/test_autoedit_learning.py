@@ -1,0 +1,81 @@
+"""AutoEdit as a learned behaviour: a small planner trained with the default objective for a few hundred steps on a
+fixed set of driving frames rewrites tokens of perturbed drafts and of its own sampled drafts, and moves them
+towards the expert (ADE down). The hand-wired token-map tests in test_decode.py check the commit rule; these check
+that training produces an editor. (At this scale the paper's form edits too: the copying that stops it on NGSIM,
+docs/autoedit.md, needs frames the model is unsure of, which a memorised set does not have.)"""
+
+import pytest
+import torch
+
+from pipeline.config import LossConfig
+from pipeline.decode import run_steps
+from pipeline.decode.autoedit import autoedit_steps
+from pipeline.decode.draft import draft_steps, initial_tokens
+from pipeline.decode.policy import Sampling
+from pipeline.losses import SupervisedObjective, scatter_tokens
+from pipeline.model.inputs import inputs_from_samples
+from pipeline.model.planner import Planner
+from pipeline.targets import TargetBuilder
+from pipeline.tokens import GOAL_POSITIONS, TrajectoryTokenizer
+from tests.factories import ROAD_TOKENS, SMALL_MODEL, driving_sample
+
+STEPS, FRAMES, ROUNDS = 300, 12, 3
+
+
+@pytest.fixture(scope="module")
+def editor():
+    """The small planner after STEPS full-batch Adam steps of the default L_sup on driving_sample 0 ... FRAMES-1;
+    -> (planner, its prompt cache of those frames, their targets)."""
+    torch.manual_seed(0)
+    tok = TrajectoryTokenizer(ROAD_TOKENS)
+    planner = Planner(SMALL_MODEL.spec(), tok)
+    samples = [driving_sample(i) for i in range(FRAMES)]
+    inputs = inputs_from_samples(samples, planner.spec)
+    cfg = LossConfig()
+    targets = TargetBuilder(tok, cfg)(samples)
+    objective = SupervisedObjective(tok, cfg, planner.spec)
+    opt = torch.optim.Adam(planner.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    planner.train()
+    for _ in range(STEPS):
+        loss = objective(planner, inputs, targets, g)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    planner.eval()
+    with torch.no_grad():
+        return planner, planner.encode_prompt(inputs), targets
+
+
+def ade(tok: TrajectoryTokenizer, tokens: torch.Tensor, expert_xy: torch.Tensor) -> float:
+    return float(torch.linalg.vector_norm(tok.detokenize(tokens) - expert_xy, dim=-1).mean())
+
+
+def greedy_edit(planner: Planner, cache, tokens: torch.Tensor):
+    with torch.no_grad():
+        return run_steps(planner, cache, tokens, autoedit_steps(ROUNDS, 0.9, Sampling()), 1.0)
+
+
+def test_the_trained_editor_repairs_scattered_drafts_towards_the_expert(editor):
+    planner, cache, targets = editor
+    tok = planner.tokenizer
+    drafts = scatter_tokens(targets.tokens, 0.5, 2.0, tok, torch.Generator().manual_seed(7))
+    rollout = greedy_edit(planner, cache, drafts)
+    assert int(rollout.changed.sum()) >= FRAMES  # at least a token per frame
+    assert (rollout.final[:, list(GOAL_POSITIONS)] == drafts[:, list(GOAL_POSITIONS)]).all()
+    before, after = ade(tok, drafts, targets.expert_xy), ade(tok, rollout.final, targets.expert_xy)
+    assert after < 0.5 * before, (before, after)
+
+
+def test_the_trained_editor_rewrites_its_own_sampled_drafts_towards_the_expert(editor):
+    planner, cache, targets = editor
+    tok = planner.tokenizer
+    start = initial_tokens(targets.tokens[:, list(GOAL_POSITIONS)], tok.mask_id)  # the goal given, as at inference
+    hot = Sampling(greedy=False, temperature=2.0, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        drafts = run_steps(planner, cache, start, draft_steps(3, tok.mask_id, hot), 2.0).final
+    rollout = greedy_edit(planner, cache, drafts)
+    edited = (rollout.final != drafts).any(1)
+    assert int(edited.sum()) >= 3  # the model rewrites its own drafts on several frames
+    before, after = ade(tok, drafts, targets.expert_xy), ade(tok, rollout.final, targets.expert_xy)
+    assert after < before, (before, after)
