@@ -3,7 +3,7 @@
 # scatter, self-correction pairs); RL tunes the paper's form and the default, each with the composed credit on every
 # edit decision and with eq. 17's rewrites-only indicator.
 #   python -m stages.grid configs/grid_ngsim.yaml configs/grid_autoedit.yaml report
-# One seed per cell, and the one-change-at-a-time chain cut to three rows, to fit this 2-core CPU; the whole chain is
+# Two seeds per cell, and the one-change-at-a-time chain cut to three rows, to fit this 2-core CPU; the whole chain is
 # grid.variants=[paper,masked,cleangoal,scatter,selfpairs]. Its outputs go under outputs/autoedit_grid/.
 baselines:
   out: outputs/autoedit_grid/baselines
@@ -16,6 +16,6 @@ grid:
   variants: [paper, masked, selfpairs]
   credits: [composed, changed]
   rl_from: [selfpairs, paper]
-  seeds: [0]
+  seeds: [0, 1]
   out: outputs/autoedit_grid
   report: outputs/autoedit_grid/report

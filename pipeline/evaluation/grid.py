@@ -223,14 +223,14 @@ def autoedit_table(regimes: list[RowScores], bootstrap: ClusterBootstrap) -> Tab
 def credit_table(groups: list[list[RowScores]], bootstrap: ClusterBootstrap) -> Table:
     """The credit ablation (section 4.4): per RL-tuned variant, every credit form against its first (composed),
     draft and + AutoEdit."""
-    reference_label = groups[0][0].row.label
+    # one RL-tuned variant: its reference row by name; several: each group's own first row
+    reference_label = groups[0][0].row.label if len(groups) == 1 else "the variant's first credit form"
     rows, lines = [], []
     for credits in groups:
-        reference = credits[0]
-        _credit_rows(credits, reference, bootstrap, rows, lines)
+        _credit_rows(credits, credits[0], bootstrap, rows, lines)
     header = ["RL credit", "Draft PDMS ± seed sd", f"Δ vs {reference_label}", "+ AutoEdit PDMS ± seed sd",
               f"Δ vs {reference_label}", "AutoEdit gain [95% CI]"]
-    return Table("credit_ablation", "Credit ablation: composed vs drafting-only credit", rows,
+    return Table("credit_ablation", "Credit ablation: RL credit forms", rows,
                  _markdown(header, lines))
 
 
