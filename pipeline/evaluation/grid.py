@@ -38,11 +38,6 @@ def rl_level(variant: str, credit: str) -> str:
     return f"{variant}-{credit}"
 
 
-def rl_levels(grid: GridConfig) -> list[str]:
-    """Every RL cell's level, variant-major in grid.rl_from's order, then credit."""
-    return [rl_level(v, c) for v in grid.rl_from for c in grid.credits]
-
-
 def checkpoint_dir(grid: GridConfig, kind: str, level: str, seed: int) -> Path:
     """Where cell (kind, level, seed) trains: grid.out/sft/<variant>-s<seed> or grid.out/rl/<variant>-<credit>-s<seed>
     (the level of rl_level)."""
@@ -227,15 +222,18 @@ def credit_table(groups: list[list[RowScores]], bootstrap: ClusterBootstrap) -> 
     reference_label = groups[0][0].row.label if len(groups) == 1 else "the variant's first credit form"
     rows, lines = [], []
     for credits in groups:
-        _credit_rows(credits, credits[0], bootstrap, rows, lines)
+        group_rows, group_lines = _credit_rows(credits, bootstrap)
+        rows += group_rows
+        lines += group_lines
     header = ["RL credit", "Draft PDMS ± seed sd", f"Δ vs {reference_label}", "+ AutoEdit PDMS ± seed sd",
               f"Δ vs {reference_label}", "AutoEdit gain [95% CI]"]
     return Table("credit_ablation", "Credit ablation: RL credit forms", rows,
                  _markdown(header, lines))
 
 
-def _credit_rows(credits: list[RowScores], reference: RowScores, bootstrap: ClusterBootstrap, rows: list[dict],
-                 lines: list[list[str]]) -> None:
+def _credit_rows(credits: list[RowScores], bootstrap: ClusterBootstrap) -> tuple[list[dict], list[list[str]]]:
+    """One RL-tuned variant's credit forms against its first: (CSV rows, markdown cells)."""
+    reference, rows, lines = credits[0], [], []
     for s in credits:
         cells, row = [s.row.label], {"key": s.row.key, "row": s.row.label}
         for method in (DRAFT, AUTOEDIT):
@@ -249,6 +247,7 @@ def _credit_rows(credits: list[RowScores], reference: RowScores, bootstrap: Clus
         cells.append(_fmt_delta(gain))
         rows.append(row)
         lines.append(cells)
+    return rows, lines
 
 
 def build_tables(grid: GridConfig, scores: dict[str, RowScores], resamples: int, seed: int = 0) -> list[Table]:
