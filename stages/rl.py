@@ -18,7 +18,7 @@ import torch
 from pipeline.devices import resolve_device
 from pipeline.model.checkpoint import trained_config
 from pipeline.rl.rollout import rollout_decode_config
-from pipeline.rl.train import train, trainer_threads
+from pipeline.rl.train import TEST_DECODES, test_name, train, trainer_threads
 from pipeline.tracking import open_store
 from stages.common import exit_on, parse_args, refuse_settings_the_checkpoint_decides
 
@@ -35,12 +35,10 @@ def main(argv: list[str] | None = None) -> None:
             refuse_settings_the_checkpoint_decides(cfg, trained_config(cfg.rl.checkpoint), cfg.rl.checkpoint, argv)
         torch.set_num_threads(trainer_threads(cfg))
         summary = train(cfg, progress=True)
-    for name in ("", "_sampled"):
-        if f"test_before{name}" not in summary:
-            continue
-        before, after = summary[f"test_before{name}"], summary[f"test_after{name}"]
+    for decode in TEST_DECODES[:1 + cfg.rl.eval_sampled]:
+        before, after = (summary[f"test_{test_name(when, decode)}"] for when in ("before", "after"))
         for method in ("draft", "autoedit"):
-            print(f"test PDMS {method + name:>16}: before {before[method]['pdms']:.1f}  "
+            print(f"test PDMS {method:>8} ({decode}): before {before[method]['pdms']:.1f}  "
                   f"after {after[method]['pdms']:.1f}")
     print(f"{summary['steps']} steps, reward {summary['reward_mean_first_step']:.3f} -> "
           f"{summary['reward_mean_last_quarter']:.3f} (last quarter) in {time.perf_counter() - start:.0f} s "
