@@ -8,7 +8,10 @@ ego at 6 and at 10 m/s:
 - nuScenes-style: the ego's length and width swapped, its position at the rear axle, and its track taken every 5th
   message of a 50 Hz CAN stream with 4 messages dropped; scored as the source corrects it (the defaults), then with
   the re-timing and the rear-axle shift off (data.scenarionet.retime_ego=[] ego_at_rear_axle=[]);
-- Waymo-style: lanes without polygons, only a recorded width.
+- Waymo-style: lanes without polygons, only a recorded width;
+- Waymo-style with a red light: the ego's connector red until t = 8.5 s and the human ego braking to stand before
+  it; scored with the light states, then exported without them (dynamic_map_states emptied, as nuScenes exports
+  are): PDM-Closed then drives into the junction and its progress is the reference the human log is held to.
 
 Every Sample of every scenario is scored (no train/test split: the baselines learn nothing), through the source's
 own work units (data_prep.scenarionet), cameras off (the baselines do not look). `--database` adds a ScenarioNet
@@ -56,10 +59,21 @@ def waymo_style() -> list[dict]:
             for i, v in enumerate(SPEEDS)]
 
 
+def red_light_style() -> list[dict]:
+    return [fx.red_light_scenario("rl0")]
+
+
+def red_light_unexported() -> list[dict]:
+    return [{**sd, "dynamic_map_states": {}} for sd in red_light_style()]
+
+
+RED, UNLIT = "Waymo-style, red light ahead", "Waymo-style, red light ahead, exported without light states"
 VARIANTS = (  # name, scenarios, settings
     ("nuScenes-style, corrected", nuscenes_style, []),
     ("nuScenes-style, not re-timed or moved to the box centre", nuscenes_style, UNCORRECTED),
     ("Waymo-style", waymo_style, []),
+    (RED, red_light_style, []),
+    (UNLIT, red_light_unexported, []),
 )
 
 
@@ -108,6 +122,11 @@ def markdown(report: dict) -> str:
     on, off = report["variants"][corrected]["human"], report["variants"][uncorrected]["human"]
     lines += ["", f"Human log with the re-timing and rear-axle shift off against on: C {off['c']:.1f} / {on['c']:.1f}, "
               f"EP {off['ep']:.1f} / {on['ep']:.1f}, PDMS {off['pdms']:.1f} / {on['pdms']:.1f}."]
+    lit, unlit = report["variants"][RED]["human"], report["variants"][UNLIT]["human"]
+    lines += ["", f"Human log stopping at the red light, with the light states against without them: EP "
+              f"{lit['ep']:.1f} / {unlit['ep']:.1f}, PDMS {lit['pdms']:.1f} / {unlit['pdms']:.1f} (PDM-Closed stops "
+              "at the light only when the export has its state; NAVSIM v1's PDMS has no red-light term, so constant "
+              "velocity, which drives through, is not marked down for it)."]
     return "\n".join(lines) + "\n"
 
 

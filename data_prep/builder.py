@@ -16,6 +16,7 @@ global frame, and the map without a route. `build_sample(scene, ego, t0)` then m
   recorded, or past the end of the recording, are invalid (and zero).
 - map: polygons and lanes within `radius_m` of the ego centre (whole objects, as NAVSIM's drivable map
   keeps them), plus the route's lanes and any polygon the route crosses; lane topology cut to the kept lanes.
+- red lights: the scene's lanes whose light is red at t0 and that the sample's map holds (map.red_lights).
 - route, command, instruction: data_prep.route (matched lanes t0 - 1.5 ... t0 + 4 s, extended along
   successors; NAVSIM's 20 m / 2 m command rule; words from route facts only).
 - meta: source, log, ego_id, t0 (s), location, ego (EgoParams as a dict). The source adds "split".
@@ -74,9 +75,10 @@ class GlobalScene:
     source: str
     log: str  # traffic window / episode id
     tracks: list[Track]
-    map: MapData  # global frame; route / route_lane_ids empty: the builder derives them
+    map: MapData  # global frame; route / route_lane_ids / red_lights empty: the builder derives them
     dt: float = 0.1
     location: str = ""
+    red_lights: dict[str, np.ndarray] = field(default_factory=dict)  # lane id -> (T,) bool: its light is red
     _index: Any = field(default=None, init=False, repr=False, compare=False)  # built once, on first use
 
 
@@ -143,6 +145,10 @@ class _SceneIndex:
             raise ValueError(f"{scene.log}: tracks must share one timeline, got lengths {sorted(lengths)}")
         self.states = np.stack([t.states for t in scene.tracks]).astype(np.float64)  # (N, T, 7)
         self.valid = np.stack([t.valid for t in scene.tracks]).astype(bool)  # (N, T)
+        bad = sorted(k for k, red in scene.red_lights.items() if np.shape(red) != (self.valid.shape[1],))
+        if bad:
+            raise ValueError(f"{scene.log}: red_lights of lanes {bad[:5]} must be ({self.valid.shape[1]},) bool, one "
+                             "per timeline frame")
         self.types = np.array([AGENT_TYPES.index(t.type) for t in scene.tracks], np.int8)
         self.size = np.array([[t.length, t.width, t.height] for t in scene.tracks], np.float64)
         self.polygon_geoms = np.array([shapely.Polygon(np.asarray(p.exterior, np.float64)) for p in scene.map.polygons],
@@ -205,6 +211,7 @@ def build_sample(scene: GlobalScene, ego: int, t0: int, *, ego_params: EgoParams
 
     agent_ids = _nearby_agents(idx, ego, t0, centre_now, radius_m)
     map_data = _local_map(scene.map, idx, origin, centre_now, radius_m, route, route_local)
+    map_data.red_lights = _red_lights(scene, t0, map_data)
     sample = Sample(
         ego_history=history.astype(np.float32),
         command=command,
@@ -217,7 +224,7 @@ def build_sample(scene: GlobalScene, ego: int, t0: int, *, ego_params: EgoParams
               "location": scene.location, "ego": asdict(params)},
     )
     if render is not None and render.enabled:
-        sample.cameras = _render(map_data, idx, agent_ids, rear, now, t0, origin, render)
+        sample.cameras = _render(scene, map_data, agent_ids, rear, now, t0, origin, render)
     return sample
 
 
@@ -296,10 +303,17 @@ def _local_map(global_map: MapData, idx: _SceneIndex, origin: np.ndarray, centre
                    route_lane_ids=list(route.lane_ids) if route is not None else [])
 
 
-def _render(map_data: MapData, idx: _SceneIndex, agent_ids: np.ndarray, rear: np.ndarray, now: int, t0: int,
+def _red_lights(scene: GlobalScene, t: int, map_data: MapData) -> list[str]:
+    """The lanes of `map_data` whose light is red at timeline frame t."""
+    lanes = {ln.id for ln in map_data.lanes} | {p.id for p in map_data.polygons if p.type in LANE_POLYGON_TYPES}
+    return sorted(k for k, red in scene.red_lights.items() if red[t] and k in lanes)
+
+
+def _render(scene: GlobalScene, map_data: MapData, agent_ids: np.ndarray, rear: np.ndarray, now: int, t0: int,
             origin: np.ndarray, render: RenderConfig) -> np.ndarray:
     from data_prep.cameras import CameraFrame, render_cameras  # only needed when rendering
 
+    idx = _index(scene)
     frames = []
     for offset in CAMERA_FRAMES:
         t = t0 + offset
@@ -307,6 +321,6 @@ def _render(map_data: MapData, idx: _SceneIndex, agent_ids: np.ndarray, rear: np
         boxes = np.zeros((len(seen), 6))
         boxes[:, 0:3] = poses_to_local(idx.states[seen, t, 0:3], origin)
         boxes[:, 3:6] = idx.size[seen]
-        frames.append(CameraFrame(ego_pose=poses_to_local(rear[now + offset, 0:3], origin),
-                                  boxes=boxes, types=idx.types[seen].copy()))
+        frames.append(CameraFrame(ego_pose=poses_to_local(rear[now + offset, 0:3], origin), boxes=boxes,
+                                  types=idx.types[seen].copy(), red_lights=_red_lights(scene, t, map_data)))
     return render_cameras(map_data, frames, render)

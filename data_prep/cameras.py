@@ -2,7 +2,9 @@
 
 Each camera sits on the ego (`camera_x_m` ahead of the rear axle, `camera_height_m` above the ground), turned by its
 yaw from the ego heading and pitched down by `camera_pitch_deg`; `fov_deg` is the horizontal field of view. A frame
-is drawn back to front with Pillow: sky and off-road ground, the drivable surface, lane lines, then agent cuboids
+is drawn back to front with Pillow: sky and off-road ground, the drivable surface, the lanes a red light closes (their
+polygons painted red: a stop line or a signal head would be a pixel or two at these resolutions), lane lines, then
+agent cuboids
 (painter's algorithm, farthest box first; within a convex box only the faces turned towards the camera are drawn, and
 they never overlap). Ground geometry is clipped to the camera's visible ground wedge in the bird's-eye view before
 projection; cuboid faces are clipped against the near plane in camera coordinates, so geometry that crosses behind
@@ -20,7 +22,7 @@ import shapely
 from PIL import Image, ImageDraw
 
 from pipeline.config import RenderConfig
-from pipeline.scene import AGENT_TYPES, DRIVABLE_POLYGON_TYPES, MapData
+from pipeline.scene import AGENT_TYPES, DRIVABLE_POLYGON_TYPES, LANE_POLYGON_TYPES, MapData
 
 NEAR_M = 0.1  # near clipping plane
 
@@ -28,6 +30,7 @@ SKY = (150, 190, 230)
 OFF_ROAD = (96, 112, 78)
 ROAD = {"ROADBLOCK": (72, 72, 78), "INTERSECTION": (72, 72, 78), "CARPARK_AREA": (95, 95, 100)}
 LANE_LINE = (225, 225, 215)
+RED_LIGHT_LANE = (170, 40, 40)
 AGENT_COLOUR = {
     "VEHICLE": (40, 90, 200),
     "PEDESTRIAN": (230, 60, 60),
@@ -47,6 +50,7 @@ class CameraFrame:
     ego_pose: np.ndarray  # (3,) rear-axle x, y, heading of the ego in the sample frame at that time
     boxes: np.ndarray  # (N, 6) x, y, heading, length, width, height of other objects (box centre), sample frame
     types: np.ndarray  # (N,) int8 index into AGENT_TYPES
+    red_lights: list[str] | None = None  # lanes whose light is red at this frame; None: the map's red_lights
 
 
 @dataclass(frozen=True)
@@ -164,6 +168,7 @@ class GroundLayer:
     surfaces: np.ndarray  # shapely Polygons of the drivable area
     surface_colours: list[tuple[int, int, int]]
     lines: np.ndarray  # shapely LineStrings of lane boundaries
+    lane_polygons: dict[str, list[shapely.Polygon]]  # lane / lane connector id -> its polygons
 
     @staticmethod
     def from_map(map_data: MapData) -> GroundLayer:
@@ -176,7 +181,19 @@ class GroundLayer:
             surfaces=surfaces,
             surface_colours=[ROAD[p.type] for p in drivable],
             lines=_object_array([shapely.LineString(line) for line in lane_boundaries(map_data)]),
+            lane_polygons=_lane_polygons(map_data),
         )
+
+    def red_lanes(self, red_lights: list[str]) -> np.ndarray:
+        return _object_array([poly for lane in red_lights for poly in self.lane_polygons.get(lane, [])])
+
+
+def _lane_polygons(map_data: MapData) -> dict[str, list[shapely.Polygon]]:
+    out: dict[str, list[shapely.Polygon]] = {}
+    for p in map_data.polygons:
+        if p.type in LANE_POLYGON_TYPES and len(p.exterior) >= 3:
+            out.setdefault(p.id, []).append(shapely.make_valid(shapely.Polygon(np.asarray(p.exterior, np.float64))))
+    return out
 
 
 def _object_array(geoms: list) -> np.ndarray:
@@ -252,7 +269,8 @@ def render_cameras(map_data: MapData, frames: list[CameraFrame], cfg: RenderConf
             sky_rows = int(np.clip(np.ceil(cam.horizon_row() - 0.5), 0, cam.height))  # rows whose centre is above
             if sky_rows:
                 draw.rectangle([0, 0, cam.width - 1, sky_rows - 1], fill=SKY)
-            _draw_ground(draw, cam, ground, line_width=s)
+            red = map_data.red_lights if frame.red_lights is None else frame.red_lights
+            _draw_ground(draw, cam, ground, ground.red_lanes(red), line_width=s)
             _draw_boxes(draw, cam, boxes, types, corners)
             if s > 1:
                 image = image.reduce(s)
@@ -260,20 +278,28 @@ def render_cameras(map_data: MapData, frames: list[CameraFrame], cfg: RenderConf
     return out
 
 
-def _draw_ground(draw: ImageDraw.ImageDraw, cam: Camera, ground: GroundLayer, line_width: int) -> None:
+def _draw_ground(draw: ImageDraw.ImageDraw, cam: Camera, ground: GroundLayer, red_lanes: np.ndarray,
+                 line_width: int) -> None:
     wedge = cam.ground_wedge()
-    if len(ground.surfaces):
-        parts, owner = shapely.get_parts(shapely.intersection(ground.surfaces, wedge), return_index=True)
-        polygons = shapely.get_type_id(parts) == shapely.GeometryType.POLYGON
-        for ring, k in _projected(cam, shapely.get_exterior_ring(parts[polygons]), owner[polygons]):
-            if len(ring) >= 3:
-                draw.polygon(_pil(ring), fill=ground.surface_colours[k])
+    _draw_surfaces(draw, cam, wedge, ground.surfaces, ground.surface_colours)
+    _draw_surfaces(draw, cam, wedge, red_lanes, [RED_LIGHT_LANE] * len(red_lanes))
     if len(ground.lines):
         parts = shapely.get_parts(shapely.intersection(ground.lines, wedge))
         parts = parts[shapely.get_type_id(parts) == shapely.GeometryType.LINESTRING]
         for line, _ in _projected(cam, parts, np.zeros(len(parts), int)):
             if len(line) >= 2:
                 draw.line(_pil(line), fill=LANE_LINE, width=line_width)
+
+
+def _draw_surfaces(draw: ImageDraw.ImageDraw, cam: Camera, wedge: shapely.Polygon, surfaces: np.ndarray,
+                   colours: list[tuple[int, int, int]]) -> None:
+    if not len(surfaces):
+        return
+    parts, owner = shapely.get_parts(shapely.intersection(surfaces, wedge), return_index=True)
+    polygons = shapely.get_type_id(parts) == shapely.GeometryType.POLYGON
+    for ring, k in _projected(cam, shapely.get_exterior_ring(parts[polygons]), owner[polygons]):
+        if len(ring) >= 3:
+            draw.polygon(_pil(ring), fill=colours[k])
 
 
 def _projected(cam: Camera, geoms: np.ndarray, owner: np.ndarray):

@@ -68,6 +68,7 @@ class Frame:
     dynamics: np.ndarray  # (4,) vx, vy, ax, ay
     command: int  # index into COMMANDS
     roadblock_ids: list[str]
+    red_lights: list[str]  # lane connector ids whose light is red (traffic_lights' is_red)
     cameras: dict[str, str]  # CAMERAS name -> data_path relative to sensor_blobs/<split>
     boxes: np.ndarray  # (N, 7) ego frame of this frame: x, y, z, length, width, height, yaw
     types: np.ndarray  # (N,) int8 index into AGENT_TYPES
@@ -119,6 +120,7 @@ def parse_frame(path: str | Path, index: int, raw: dict) -> Frame:
     roadblock_ids = r.get("roadblock_ids")
     if not isinstance(roadblock_ids, (list, tuple)):
         raise r.error("roadblock_ids", "a list of roadblock id strings", "malformed value")
+    red_lights = _red_lights(r)
     try:
         timestamp = int(r.get("timestamp"))
     except (TypeError, ValueError):
@@ -141,12 +143,25 @@ def parse_frame(path: str | Path, index: int, raw: dict) -> Frame:
         dynamics=dynamics,
         command=int(np.argmax(command)),
         roadblock_ids=[str(b) for b in roadblock_ids],
+        red_lights=red_lights,
         cameras=cameras,
         boxes=boxes,
         types=types,
         velocities=velocities,
         track_tokens=tracks,
     )
+
+
+def _red_lights(r: _FrameReader) -> list[str]:
+    lights = r.get("traffic_lights")
+    pairs = lights if isinstance(lights, (list, tuple)) else None
+    if pairs is None or not all(isinstance(p, (list, tuple)) and len(p) == 2 for p in pairs):
+        raise r.error("traffic_lights", "a list of (lane_connector_id, is_red) pairs", "malformed value")
+    bad = [p for p in pairs if isinstance(p[1], str) or p[1] not in (0, 1)]
+    if bad:
+        raise r.error("traffic_lights", f"is_red a bool in every (lane_connector_id, is_red) pair, got {bad[0]!r}",
+                      "malformed value")
+    return sorted({str(lane) for lane, red in pairs if red})
 
 
 def _parse_annotations(r: _FrameReader) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:

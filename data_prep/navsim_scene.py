@@ -128,7 +128,9 @@ def scene_map(nmap: NuplanMap, frame: Frame, log: Path, ego: EgoParams) -> tuple
             lane = nmap.lanes[obj_id]
             lanes.append(Lane(obj_id, points_to_local(lane.baseline, origin).astype(np.float32), list(lane.successors),
                               lane.left, lane.right, lane.speed_limit))
-    map_data = MapData(polygons, lanes, points_to_local(route.centerline, origin).astype(np.float32), route.lane_ids)
+    kept = {p.id for p in polygons}
+    map_data = MapData(polygons, lanes, points_to_local(route.centerline, origin).astype(np.float32), route.lane_ids,
+                       red_lights=[lane for lane in frame.red_lights if lane in kept])
     return map_data, intersection_turn(nmap, route, origin)
 
 

@@ -8,9 +8,9 @@ Pickles can run code when loaded: they are read with data_prep.pickles' restrict
 plain data only, and should come from trusted databases all the same (docs/security.md).
 
 Scenario: `tracks` (per frame `position`, `heading`, `velocity`, `valid`, `length`, `width`, `height`, and a
-`type`), `map_features` (data_prep.scenarionet_map), `metadata` (`sdc_id`, `ts`, `dataset`, `map`, ...) on a 10 Hz
-timeline. `dynamic_map_states` (traffic lights) are not read: Samples carry no traffic-light states and the
-scorer's PDM-Closed has none to stop at (pipeline/pdms/pdm_closed.py), for this source as for NAVSIM's.
+`type`), `map_features` (data_prep.scenarionet_map), `dynamic_map_states` (traffic lights, data_prep.
+scenarionet_lights: a sample's map.red_lights are the lanes red at its t0, PDM-Closed's stop lines), `metadata`
+(`sdc_id`, `ts`, `dataset`, `map`, ...) on a 10 Hz timeline.
 The ego is the SDC; one sample every `stride_s` where its track covers t0 - 1.5 s ... t0 + 4 s. Classes map to
 NAVSIM's: VEHICLE, PEDESTRIAN, CYCLIST -> BICYCLE, TRAFFIC_CONE, TRAFFIC_BARRIER -> BARRIER, TRAFFIC_OBJECT and
 OTHER -> GENERIC_OBJECT. Box sizes are each track's median over its valid frames.
@@ -52,6 +52,7 @@ from data_prep.builder import (
 )
 from data_prep.geometry import wrap_angle
 from data_prep.pickles import load_pickle
+from data_prep.scenarionet_lights import red_light_timelines
 from data_prep.scenarionet_map import scenario_map
 from data_prep.skips import SkipReport
 from pipeline.config import Config, ScenarioNetConfig
@@ -176,10 +177,12 @@ def read_scenario(path: str | Path, sn: ScenarioNetConfig, location: str = "") -
             track, fixes = _fix_ego(track, dataset, sn)
         tracks.append(track)
     map_data, notes = scenario_map(path, sd["map_features"], dataset, sn)
+    red_lights, light_notes = red_light_timelines(path, sd.get("dynamic_map_states"),
+                                                  {ln.id for ln in map_data.lanes}, total)
     scene = GlobalScene(source=SOURCE, log=str(sd.get("id", meta.get("scenario_id", Path(path).stem))),
-                        tracks=tracks, map=map_data, dt=AGENT_DT, location=location)
+                        tracks=tracks, map=map_data, dt=AGENT_DT, location=location, red_lights=red_lights)
     params = ego_params_from_box(tracks[ego].length, tracks[ego].width, tracks[ego].height)
-    return Scenario(scene, ego, params, dataset, fixes + notes.lines())
+    return Scenario(scene, ego, params, dataset, fixes + notes.lines() + light_notes)
 
 
 def _timeline(path: str, meta: dict) -> int:

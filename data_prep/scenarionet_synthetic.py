@@ -90,6 +90,27 @@ def can_ego_xy(dropped: list[int], speed=10.0, x0=-60.0, can_hz=50.0) -> np.ndar
     return np.column_stack([x0 + speed * kept / can_hz, np.full(FRAMES, EGO_Y)])
 
 
+def stopping_ego_xy(speed=10.0, x0=-60.0, stop_x=-5.5, decel=2.5) -> np.ndarray:
+    """The ego at `speed` braking at `decel` to stand with its centre at `stop_x` (before the junction at x = 0)."""
+    t = np.arange(FRAMES) * DT
+    brake_x = stop_x - speed**2 / (2 * decel)
+    t_brake = (brake_x - x0) / speed
+    tau = np.clip(t - t_brake, 0.0, speed / decel)
+    x = np.where(t < t_brake, x0 + speed * t, brake_x + speed * tau - decel * tau**2 / 2)
+    return np.column_stack([x, np.full(FRAMES, EGO_Y)])
+
+
+def red_light_scenario(name: str, green_from: int = 85) -> dict:
+    """Waymo-style road() with the ego's connector c_r red until frame `green_from` (Waymo's LANE_STATE_* names)
+    and the ego stopping before it; the left connector c_l green throughout."""
+    sd = scenario(name, dataset="waymo", ego=stopping_ego_xy(), features=waymo_road())
+    sd["dynamic_map_states"] = {
+        "l_r": light("c_r", ["LANE_STATE_STOP"] * green_from + ["LANE_STATE_GO"] * (FRAMES - green_from)),
+        "l_l": light("c_l", ["LANE_STATE_GO"] * FRAMES, stop_point=(0.0, -EGO_Y)),
+    }
+    return sd
+
+
 def scenario(name, *, dataset="nuscenes", ego=None, ego_size=(4.08, 1.73), meta=None, features=None) -> dict:
     """Ego (sdc "ego", heading 0 along in_r), a car ahead in the left lane, a pedestrian standing at the
     junction corner (10, 8) and a cone beside the road, on road() (or the map `features`)."""
@@ -104,6 +125,13 @@ def scenario(name, *, dataset="nuscenes", ego=None, ego_size=(4.08, 1.73), meta=
             "metadata": {"ts": np.arange(FRAMES) * DT, "sdc_id": "ego", "dataset": dataset, "map": "boston-seaport",
                          "scenario_id": name, "coordinate": "right-handed", "metadrive_processed": False,
                          **(meta or {})}}
+
+
+def light(lane_id: str, statuses: list, stop_point=(0.0, EGO_Y)) -> dict:
+    """A dynamic_map_states entry: the light controlling `lane_id`, one status per frame."""
+    return {"type": "TRAFFIC_LIGHT", "lane": lane_id, "stop_point": [*stop_point, 0.0],
+            "state": {"object_state": list(statuses)},
+            "metadata": {"type": "TRAFFIC_LIGHT", "track_length": len(statuses), "object_id": lane_id}}
 
 
 def write_database(folder: Path, scenarios: list[dict], subfolder: str = "") -> Path:

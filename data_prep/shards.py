@@ -10,7 +10,7 @@ concatenated point array per kind; the json gives each polygon's and lane's poin
 |---------------------|---------------------------------------------------------------------------------|
 | meta.json           | format, command, instruction, meta, agent_tokens, polygons [{id, type, points}],|
 |                     | lanes [{id, successors, left, right, speed_limit, points}], route_lane_ids,     |
-|                     | cameras ([frames, cameras] of the cam*.png members, or null: none)              |
+|                     | red_lights, cameras ([frames, cameras] of the cam*.png members, or null: none)  |
 | ego_history.npy     | (4, 7) float32        | expert.npy      (8, 3) float32                          |
 | agent_types.npy     | (A,) int8             | agent_size.npy  (A, 3) float32                          |
 | agent_states.npy    | (A, 51, 5) float32    | agent_valid.npy (A, 51) bool                            |
@@ -52,7 +52,7 @@ from pipeline.errors import ConfigError, DataError
 from pipeline.io import atomic_write_json
 from pipeline.scene import AGENT_FRAMES, FUTURE_STEPS, HISTORY_STEPS, Agents, Lane, MapData, MapPolygon, Sample
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the map's red_lights (format 1 shards predate traffic-light states: prepare again)
 SPLITS = ("train", "test")
 MANIFEST = "manifest.json"
 DIGEST_MEMBER = "sha256"
@@ -166,6 +166,7 @@ def encode_sample(sample: Sample) -> EncodedSample:
         "lanes": [{"id": lane.id, "successors": list(lane.successors), "left": lane.left, "right": lane.right,
                    "speed_limit": lane.speed_limit, "points": len(lane.centerline)} for lane in m.lanes],
         "route_lane_ids": list(m.route_lane_ids),
+        "red_lights": list(m.red_lights),
         "cameras": None if cams is None else list(cams.shape[:2]),
     }
     try:
@@ -275,10 +276,11 @@ def decode_sample(record: dict[str, Any], shard: str = "<memory>") -> Sample:
         lanes = [Lane(id=d["id"], centerline=pts, successors=list(d["successors"]), left=d["left"], right=d["right"],
                       speed_limit=d["speed_limit"]) for d, pts in zip(doc["lanes"], lane_points)]
         tokens = list(doc["agent_tokens"])
-        scalars = (doc["command"], doc["instruction"], doc["meta"], doc["route_lane_ids"], doc["cameras"])
+        scalars = (doc["command"], doc["instruction"], doc["meta"], doc["route_lane_ids"], doc["red_lights"],
+                   doc["cameras"])
     except (KeyError, TypeError, ValueError) as e:
         raise bad("meta.json", f"the map structure and scalar fields of format {FORMAT_VERSION} ({e!r})") from None
-    command, instruction, meta, route_lane_ids, camera_grid = scalars
+    command, instruction, meta, route_lane_ids, red_lights, camera_grid = scalars
     if any(len(arrays[k]) != len(tokens) for k in _AGENT_ARRAYS):
         raise bad("meta.json", f"as many agent_tokens ({len(tokens)}) as rows in every agent array")
 
@@ -290,7 +292,8 @@ def decode_sample(record: dict[str, Any], shard: str = "<memory>") -> Sample:
         expert=arrays["expert.npy"],
         agents=Agents(tokens=tokens, types=arrays["agent_types.npy"], size=arrays["agent_size.npy"],
                       states=arrays["agent_states.npy"], valid=arrays["agent_valid.npy"]),
-        map=MapData(polygons=polygons, lanes=lanes, route=arrays["route.npy"], route_lane_ids=list(route_lane_ids)),
+        map=MapData(polygons=polygons, lanes=lanes, route=arrays["route.npy"], route_lane_ids=list(route_lane_ids),
+                    red_lights=list(red_lights)),
         cameras=cameras,
         meta=meta,
     )

@@ -97,6 +97,9 @@ class MapData:
     lanes: list[Lane]
     route: np.ndarray  # (R, 2) float32: the route centreline that ego progress is measured along
     route_lane_ids: list[str]
+    # Lanes / lane connectors whose traffic light is red at t0 (NAVSIM's traffic_lights with is_red). On the
+    # route, their polygons are PDM-Closed's stop lines; empty where the source records no light states.
+    red_lights: list[str] = field(default_factory=list)
 
     def polygons_of(self, types: frozenset[str] | set[str]) -> list[MapPolygon]:
         return [p for p in self.polygons if p.type in types]

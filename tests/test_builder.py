@@ -217,6 +217,24 @@ def test_cameras_get_the_sample_frame_scene(monkeypatch):
     assert seen["map"] is sample.map
 
 
+def test_red_lights_at_t0_and_at_each_camera_frame(monkeypatch):
+    import data_prep.cameras as cameras
+
+    seen = {}
+    monkeypatch.setattr(cameras, "render_cameras", lambda m, frames, cfg: seen.update(frames=frames) or
+                        np.zeros((len(frames), 3, cfg.height, cfg.width, 3), np.uint8))
+    scene = straight_scene()
+    turns_red = np.arange(T) >= T0  # red from t0 on: green in the t0 - 0.5 s camera frame
+    scene.red_lights = {"MB": turns_red, "LB": ~turns_red, "nowhere": np.ones(T, bool)}
+    sample = build_sample(scene, 0, T0, ego_params=EGO, render=RenderConfig(width=8, height=4))
+    assert sample.map.red_lights == ["MB"]  # lanes of the map only
+    assert [f.red_lights for f in seen["frames"]] == [["LB"], ["MB"]]
+    scene = straight_scene()
+    scene.red_lights = {"MB": np.ones(T - 1, bool)}
+    with pytest.raises(ValueError, match=r"red_lights of lanes \['MB'\] must be"):
+        build_sample(scene, 0, T0, ego_params=EGO)
+
+
 def test_real_rendering_shape():
     render = RenderConfig(width=16, height=8, supersample=1)
     sample = build_sample(straight_scene(), 0, T0, ego_params=EGO, render=render)

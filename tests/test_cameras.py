@@ -5,7 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from data_prep.cameras import AGENT_COLOUR, LANE_LINE, OFF_ROAD, SKY, CameraFrame, lane_boundaries, render_cameras
+from data_prep.cameras import (
+    AGENT_COLOUR,
+    LANE_LINE,
+    OFF_ROAD,
+    RED_LIGHT_LANE,
+    SKY,
+    CameraFrame,
+    lane_boundaries,
+    render_cameras,
+)
 from pipeline.config import RenderConfig
 from pipeline.scene import AGENT_TYPES, Lane, MapData, MapPolygon
 
@@ -143,6 +152,25 @@ def test_road_and_lane_lines_project_onto_the_ground():
     assert abs(left - (CX - FOCAL * 1.75 / d)) <= 1.0 and abs(right - (CX + FOCAL * 1.75 / d)) <= 1.0
     assert np.linalg.norm(out[63, int(left)].astype(float) - LANE_LINE) < 90  # a line pixel, mixed with the road
     assert (out[63, 60:68] != OFF_ROAD).any(axis=-1).all()  # road between the lines
+
+
+def test_a_red_light_paints_its_lane_red_at_that_frame_only():
+    # A connector 20 ... 40 m ahead of the rear axle, 18.5 ... 38.5 m from the camera 1.6 m up (pitch 0): its
+    # ground rows are CY + FOCAL * 1.6 / d, i.e. 35.8 ... 39.9
+    road = straight_road()
+    ring = np.array([[20, 1.75], [40, 1.75], [40, -1.75], [20, -1.75]], np.float32)
+    road.polygons.append(MapPolygon("C", "LANE_CONNECTOR", ring))
+    road.lanes.append(Lane("C", np.array([[20, 0.0], [40, 0.0]], np.float32)))
+    road.red_lights = ["C"]
+    lit, unlit = render_cameras(road, [frame(), CameraFrame(np.zeros(3), np.zeros((0, 6)), np.zeros(0, np.int8),
+                                                            red_lights=[])], CFG)
+    red = colour_mask(lit[FRONT], RED_LIGHT_LANE, tol=30.0)
+    rows, cols = np.nonzero(red)
+    assert red.sum() > 20 and rows.min() >= 35 and rows.max() <= 40
+    assert abs((cols.min() + cols.max() + 1) / 2 - CX) <= 1.0
+    assert not colour_mask(unlit[FRONT], RED_LIGHT_LANE, tol=30.0).any()
+    road.red_lights = []
+    assert np.array_equal(render_cameras(road, [frame()], CFG)[0], unlit)
 
 
 def test_lane_boundaries_drop_the_end_caps():

@@ -27,6 +27,7 @@ def _same(a, b) -> None:
     assert (a.command, a.instruction) == (b.command, b.instruction)
     assert np.array_equal(a.agents.states, b.agents.states) and a.agents.tokens == b.agents.tokens
     assert np.array_equal(a.map.route, b.map.route) and a.map.route_lane_ids == b.map.route_lane_ids
+    assert a.map.red_lights == b.map.red_lights
     for p, q in zip(a.map.polygons, b.map.polygons, strict=True):
         assert (p.id, p.type) == (q.id, q.type) and np.array_equal(p.exterior, q.exterior)
     for p, q in zip(a.map.lanes, b.map.lanes, strict=True):
@@ -37,10 +38,11 @@ def _same(a, b) -> None:
 def test_mirroring_twice_gives_the_sample_back_and_keeps_its_key():
     s = busy_road(3, n_objects=10)
     s = replace(s, cameras=np.random.default_rng(0).integers(0, 256, (2, 3, 8, 16, 3), dtype=np.uint8))
+    s.map.red_lights = ["lane_1"]
     once, twice = mirror_sample(s), mirror_sample(mirror_sample(s))
     _same(twice, s)
     assert once.meta["mirrored"] and not twice.meta["mirrored"] and once.key == s.key
-    assert not np.array_equal(once.agents.states, s.agents.states)
+    assert not np.array_equal(once.agents.states, s.agents.states) and once.map.red_lights == ["lane_1"]
 
 
 def test_every_field_is_reflected_in_the_ego_axis_by_hand():

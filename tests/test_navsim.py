@@ -214,6 +214,20 @@ def test_map_route_and_drivable_area_in_the_ego_frame(ws):
     assert shapely.contains_xy(drivable, s.expert[:, 0], s.expert[:, 1]).all()
 
 
+def test_red_lights_of_the_current_frame_stop_pdm_closed(ws):
+    from pipeline.pdms import Scorer
+
+    green = run(ws)[0][-1]  # current frame 9, 45 m before connector 2002 of the ego's route 1012 -> 2002 -> 1022
+    _mutate(ws, lambda frames: [f.__setitem__("traffic_lights", [(2002, k == 9), (2001, False), (999, True)])
+                                for k, f in enumerate(frames)])
+    samples = run(ws)[0]
+    assert [s.map.red_lights for s in samples] == [["2002"] if s is samples[-1] else [] for s in samples]
+    front = EgoParams().rear_axle_to_center + EgoParams().length / 2
+    edge = min(p.exterior[:, 0].min() for p in samples[-1].map.polygons if p.id == "2002")
+    red_end, green_end = (Scorer().prepare(s).reference_poses[-1, 0] + front for s in (samples[-1], green))
+    assert red_end < edge < green_end
+
+
 def test_cameras_are_the_logs_jpegs_in_order(ws):
     s = run(ws)[0][0]  # cameras of frames 2 (t0 - 0.5 s) and 3 (t0)
     assert s.cameras.shape == (2, 3, H, W, 3) and s.cameras.dtype == np.uint8
@@ -284,6 +298,8 @@ def test_pickle_naming_other_code_is_refused(ws):
     (lambda f: f[19]["anns"]["gt_names"].__setitem__(0, "ufo"), r"frames\[19\]\.anns\.gt_names",
      "navsim: unknown class"),
     (lambda f: f[19]["cams"].pop("CAM_R0"), r"frames\[19\]\.cams\.CAM_R0", "navsim: missing key"),
+    (lambda f: f[19].__setitem__("traffic_lights", [(2001, "red")]), r"frames\[19\]\.traffic_lights",
+     "navsim: malformed value"),
 ])
 def test_malformed_frame_names_file_and_field(ws, mutate, field, reason):
     _mutate(ws, mutate)

@@ -17,7 +17,7 @@ from pipeline.pdms.metrics import ProposalMetrics
 from pipeline.pdms.pdm_closed import forecast_objects
 from pipeline.pdms.sample_scene import scene_from_sample
 from pipeline.pdms.synthetic import ObjectSpec, busy_road, straight_road
-from pipeline.scene import MapPolygon
+from pipeline.scene import EgoParams, MapPolygon
 
 
 def _metrics(nc, dac, progress, ttc=None, c=None) -> ProposalMetrics:
@@ -106,6 +106,47 @@ def test_pdm_closed_forecast():
     assert forecast.tokens == ["obj_0", "obj_1"] and forecast.ignored.tolist() == [True, False]
     # constant velocity at 0.2 s resolution: frames 2 and 3 both show t = 0.2 s (x = 32)
     np.testing.assert_allclose(forecast.poses[1, [1, 2, 3, 50], 0], [30.0, 32.0, 32.0, 80.0], atol=1e-5)
+
+
+def _junction(x0: float, red: bool = True, on_route: bool = True, x1: float = 60.0):
+    """straight_road at 10 m/s (limit 15) with a lane connector over lane 0 from x0 to x1, its light red or not."""
+    sample = straight_road(10.0, speed_limit=15.0)
+    ring = np.array([[x0, -1.75], [x1, -1.75], [x1, 1.75], [x0, 1.75], [x0, -1.75]], np.float32)
+    sample.map.polygons.append(MapPolygon("junction", "LANE_CONNECTOR", ring))
+    if on_route:
+        sample.map.route_lane_ids.append("junction")
+    sample.map.red_lights = ["junction"] if red else []
+    return sample
+
+
+def test_pdm_closed_stops_at_a_red_light_on_its_route():
+    front = EgoParams().rear_axle_to_center + EgoParams().length / 2  # rear axle -> front bumper
+    stopped = Scorer().prepare(_junction(40.0))
+    final = stopped.reference_states[0, -1]
+    # IDM towards a static obstacle whose near edge is x = 40: the front bumper ends short of it, braking
+    # (from 10 m/s to under half of that; IDM comes to rest only after the 4 s)
+    assert 30.0 < final[C.X] + front < 40.0 and final[C.VX] < 5.0
+    # a green light, or a red one off the route, is no obstacle: as on the free road (45 ... 52 m)
+    for free in (_junction(40.0, red=False), _junction(40.0, on_route=False)):
+        assert Scorer().prepare(free).reference_states[0, -1, C.X] > 45.0
+    # the ego already wholly inside the red connector clears it; one whose nose is over the line stops hard
+    assert Scorer().prepare(_junction(-10.0)).reference_states[0, -1, C.X] > 45.0
+    # (the IDM reference brakes at its limit: it comes to rest within 10^2 / (2 * 3) m, plus the first step)
+    nose_over = Scorer().prepare(_junction(3.0)).reference_poses[:, 0]
+    assert nose_over[-1] < 10.0 ** 2 / (2 * C.IDM_DECEL_MAX) + 1.0 and nose_over[-1] - nose_over[-5] < 0.05
+
+
+def test_a_red_light_moves_the_progress_reference_only():
+    # Driving through the red light is not a collision (NAVSIM's scorer skips red lights) and, with PDM-Closed
+    # stopped short of it, a constant-velocity plan makes all the progress there is: EP 1 instead of < 1.
+    red, green = _junction(40.0), _junction(40.0, red=False)
+    plan = constant_velocity_trajectory(red)[None]
+    with_red, with_green = score(red, plan), score(green, plan)
+    for k in ("nc", "dac", "ttc", "c"):
+        assert with_red[k][0] == with_green[k][0] == 1.0, k
+    assert with_red["ep"][0] == 1.0 and with_green["ep"][0] < 0.95
+    scorer = Scorer()  # the same sample key with other lights is another scene, not the cached one
+    assert scorer.prepare(red) is not scorer.prepare(green)
 
 
 def test_scorer_cache_and_pickling():

@@ -187,6 +187,50 @@ def test_waymo_style_lanes_without_polygons_get_their_recorded_width():
     assert notes.counts["lane polygons built from centrelines"] == 6
 
 
+def _lit(statuses_c_r, **extra_lights) -> dict:
+    sd = fx.scenario("lit", dataset="waymo")
+    sd["dynamic_map_states"] = {"l_r": fx.light("c_r", statuses_c_r), **extra_lights}
+    return sd
+
+
+RED_THEN_GREEN = ["LANE_STATE_STOP"] * 50 + ["LANE_STATE_GO"] * (fx.FRAMES - 50)  # red until t = 5 s
+
+
+def test_red_lights_are_the_lanes_red_at_t0(tmp_path):
+    lights = {"l_l": fx.light("c_l", ["TRAFFIC_LIGHT_GREEN"] * fx.FRAMES),
+              "l_x": fx.light("nowhere", ["TRAFFIC_LIGHT_RED"] * fx.FRAMES),
+              "l_a": fx.light("c_l", [1] + [None] * (fx.FRAMES - 1))}  # Waymo's enum: 1 = ARROW_STOP, at t = 0 only
+    samples, _ = run(one_db(tmp_path, _lit(RED_THEN_GREEN, **lights)))
+    assert [s.map.red_lights for s in samples] == [["c_r"] if s.meta["t0"] < 5.0 else [] for s in samples]
+    assert "1 traffic lights of lanes not in the map dropped" in samples[0].meta["fixes"]
+
+
+def test_pdm_closed_stops_at_the_red_light_of_a_scenario(tmp_path):
+    # t0 = 3 s: the ego centre is at x = -30, the junction (c_r's near edge) at x = 0; at 10 m/s and a
+    # 13.4 m/s default limit PDM-Closed crosses it within 4 s when the light is green, and stays short when red
+    from pipeline.pdms import Scorer
+
+    def front_and_edge(statuses):
+        (s,) = [s for s in run(one_db(tmp_path / str(len(statuses)), _lit(statuses)))[0] if s.meta["t0"] == 3.0]
+        edge = min(p.exterior[:, 0].min() for p in s.map.polygons if p.id == "c_r")
+        front = Scorer().prepare(s).reference_poses[-1, 0] + s.ego_params.rear_axle_to_center + s.ego_params.length / 2
+        return front, edge, s.map.red_lights
+
+    front, edge, red = front_and_edge(RED_THEN_GREEN)
+    assert red == ["c_r"] and front < edge
+    front, edge, red = front_and_edge(["TRAFFIC_LIGHT_GREEN"] * (fx.FRAMES - 1) + ["LANE_STATE_GO"])
+    assert red == [] and front > edge + 5.0
+
+
+@pytest.mark.parametrize("statuses, field", [
+    (["LANE_STATE_STOP"] * 10, "dynamic_map_states[l_r].state.object_state"),
+    (["LANE_STATE_GO"] * 3 + ["PURPLE"] * (fx.FRAMES - 3), "dynamic_map_states[l_r].state.object_state[3]"),
+])
+def test_bad_light_states_name_file_and_field(tmp_path, statuses, field):
+    with pytest.raises(DataError, match=re.escape(f"sd_waymo_test_lit.pkl: field '{field}'")):
+        run(one_db(tmp_path, _lit(statuses)))
+
+
 # ------------------------------------------------------------------------------------------------ splits, layout
 
 def test_split_by_log_and_location(tmp_path):

@@ -9,12 +9,17 @@ PDM scorer against that forecast, and the best one is the reference.
 
 As in NAVSIM, the leading-agent state of the very first IDM step is unset (zero progress), so every
 proposal brakes at the IDM limit for 0.1 s before the first leader update; this is reproduced.
-Traffic lights: Samples carry none, so no red-light obstacles exist.
+
+Traffic lights: the on-route lane connectors whose light is red at t0 (ScoringScene.red_lights) are static
+obstacles in every forecast frame, leading-agent candidates like the objects: a red light is a stop line at the
+connector's near edge, for the rest of the rollout. One the ego's footprint already lies wholly inside at t0 is
+ignored (the ego is in the junction and clears it); one it only overlaps stays. They are not objects of the
+scored forecast: NAVSIM's collision and TTC checks skip its red-light tokens.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
@@ -118,31 +123,62 @@ def _idm_step(progress: np.ndarray, velocity: np.ndarray, lead: np.ndarray, targ
     return progress + C.DT * velocity, velocity + C.DT * accel
 
 
-def _leading_agents(path: Path, corridor, objects: Objects, polygons: np.ndarray, frame: int,
-                    progress: np.ndarray, poses: np.ndarray, ego: EgoParams) -> np.ndarray:
-    """(B, 3) lead progress, velocity, rear length for proposals at `progress` / `poses` (B, 3); polygons
-    (A,) are the objects' boxes at `frame`. Without a leader the gap is to the path's end."""
+@dataclass
+class Obstacles:
+    """What PDM-Closed's IDM can follow at one forecast frame: the forecast objects' boxes and the red lights."""
+
+    polygons: np.ndarray  # (N,) shapely polygons
+    points: np.ndarray  # (N, 2) the point whose projection on the path is the obstacle's progress
+    speed: np.ndarray  # (N,) ground speed along `heading`; 0 for static objects and red lights
+    heading: np.ndarray  # (N,)
+
+    @staticmethod
+    def at_frame(objects: Objects, boxes: np.ndarray, frame: int, red_lights: np.ndarray) -> Obstacles:
+        """boxes (A,) are the objects' polygons at `frame`; ignored objects are left out."""
+        keep = np.flatnonzero(~objects.ignored)
+        velocity = objects.velocity[keep, 0]
+        speed = np.where(objects.is_agent[keep], np.hypot(velocity[:, 0], velocity[:, 1]), 0.0)
+        red_points = shapely.get_coordinates(shapely.centroid(red_lights)).reshape(-1, 2)
+        return Obstacles(
+            polygons=np.concatenate([boxes[keep], red_lights]).astype(object),
+            points=np.concatenate([objects.poses[keep, frame, :2].reshape(-1, 2), red_points]),
+            speed=np.concatenate([speed, np.zeros(len(red_lights))]),
+            heading=np.concatenate([objects.poses[keep, 0, 2], np.zeros(len(red_lights))]),
+        )
+
+
+def _leading_agents(path: Path, corridor, obstacles: Obstacles, progress: np.ndarray, poses: np.ndarray,
+                    ego: EgoParams) -> np.ndarray:
+    """(B, 3) lead progress, velocity, rear length for proposals at `progress` / `poses` (B, 3). Without a
+    leader the gap is to the path's end."""
     b = len(progress)
     out = np.zeros((b, 3))
     out[:, 0] = path.length
     out[:, 2] = ego.length / 2
-    candidates = np.flatnonzero(~objects.ignored & shapely.intersects(corridor, polygons)) if len(objects) else []
+    candidates = np.flatnonzero(shapely.intersects(corridor, obstacles.polygons))
     if len(candidates) == 0:
         return out
-    obj_progress = path.project(objects.poses[candidates, frame, :2])
+    obj_progress = path.project(obstacles.points[candidates])
     ego_corners, _ = ego_footprint(poses, ego.length, ego.width, ego.rear_axle_to_center)
     ego_polygons = shapely.polygons(ego_corners)
-    distances = shapely.distance(ego_polygons[:, None], polygons[candidates][None, :])  # (B, K)
+    distances = shapely.distance(ego_polygons[:, None], obstacles.polygons[candidates][None, :])  # (B, K)
     for i in range(b):
         ahead = np.flatnonzero(obj_progress > progress[i])
         if len(ahead) == 0:
             continue
         nearest = candidates[ahead[np.argmin(distances[i, ahead])]]
-        out[i] = [progress[i] + distances[i, ahead].min(), 0.0, 0.0]
-        if objects.is_agent[nearest]:
-            v = objects.velocity[nearest, 0]
-            out[i, 1] = np.hypot(v[0], v[1]) * np.cos(normalize_angle(objects.poses[nearest, 0, 2] - poses[i, 2]))
+        along = np.cos(normalize_angle(obstacles.heading[nearest] - poses[i, 2]))
+        out[i] = [progress[i] + distances[i, ahead].min(), obstacles.speed[nearest] * along, 0.0]
     return out
+
+
+def red_light_obstacles(scene: ScoringScene) -> np.ndarray:
+    """(R,) polygons of the scene's red lights, less those the ego's t0 footprint lies wholly inside."""
+    if not scene.red_lights:
+        return np.zeros(0, object)
+    polygons = shapely.polygons([np.asarray(r, np.float64) for r in scene.red_lights])
+    corners, _ = ego_footprint(scene.ego_state, scene.ego.length, scene.ego.width, scene.ego.rear_axle_to_center)
+    return polygons[~shapely.within(shapely.Polygon(corners), polygons)]
 
 
 def idm_proposals(scene: ScoringScene, paths: list[Path], speed_limit: float | None,
@@ -150,8 +186,10 @@ def idm_proposals(scene: ScoringScene, paths: list[Path], speed_limit: float | N
     """The 15 proposals' poses, (len(paths) * 5, 41, 3): path-major, speed fraction minor."""
     targets = np.array(C.PDM_SPEED_FRACTIONS) * (speed_limit if speed_limit is not None else C.PDM_FALLBACK_SPEED)
     corners = forecast.corners()
-    polygons = [shapely.polygons(corners[:, f]) if len(forecast) else np.zeros(0, object)
-                for f in range(forecast.frames)]
+    red_lights = red_light_obstacles(scene)
+    no_boxes = np.zeros(0, object)
+    obstacles = [Obstacles.at_frame(forecast, shapely.polygons(corners[:, f]) if len(forecast) else no_boxes, f,
+                                    red_lights) for f in range(forecast.frames)]
     rear_axle = scene.ego_state[:2]
     out = []
     for path in paths:
@@ -167,7 +205,7 @@ def idm_proposals(scene: ScoringScene, paths: list[Path], speed_limit: float | N
         shapely.prepare(corridor)
         for k in range(1, C.NUM_STATES):
             if k % C.PDM_LEAD_UPDATE_STEPS == 0:
-                lead = _leading_agents(path, corridor, forecast, polygons[k], k, progress, poses[:, k - 1], scene.ego)
+                lead = _leading_agents(path, corridor, obstacles[k], progress, poses[:, k - 1], scene.ego)
             progress, velocity = _idm_step(progress, velocity, lead, targets)
             poses[:, k] = path.interpolate(progress)
         out.append(poses)

@@ -17,6 +17,9 @@
   lanes merged), otherwise every corner is off the drivable area.
 - Route: map.route is the centreline ego progress is measured along and PDM-Closed follows; the starting
   lane's speed_limit sets PDM-Closed's target speeds (15 m/s where the lane has none).
+- Traffic lights: the polygons of map.red_lights that are on the route (ids in map.route_lane_ids), as NAVSIM
+  takes the red lane connectors of its route lanes: PDM-Closed's stop lines. A red light whose lane is not in
+  the Sample's map is not there to stop at.
 - Time: t0 is taken as 0 us (a Sample keeps no absolute time stamp), so NAVSIM's microsecond truncation of
   the sample times has no effect.
 """
@@ -32,7 +35,7 @@ from pipeline.pdms.areas import MapAreas
 from pipeline.pdms.geometry import ego_footprint
 from pipeline.pdms.observation import Objects
 from pipeline.pdms.scoring_scene import ScoringScene
-from pipeline.scene import Sample
+from pipeline.scene import LANE_POLYGON_TYPES, Sample
 
 
 def sample_name(sample: Sample) -> str:
@@ -88,4 +91,10 @@ def scene_from_sample(sample: Sample) -> ScoringScene:
     ego = sample.ego_params
     _, center = ego_footprint(state, ego.length, ego.width, ego.rear_axle_to_center)
     return ScoringScene(ego_state=state, ego=ego, objects=sample_objects(sample),
-                        areas=sample_map_areas(sample, center), centerline=route)
+                        areas=sample_map_areas(sample, center), centerline=route, red_lights=red_light_rings(sample))
+
+
+def red_light_rings(sample: Sample) -> list[np.ndarray]:
+    red = set(sample.map.red_lights) & set(sample.map.route_lane_ids)
+    return [np.asarray(p.exterior, np.float64) for p in sample.map.polygons
+            if p.id in red and p.type in LANE_POLYGON_TYPES]

@@ -58,7 +58,7 @@ def _fingerprint(sample: Sample) -> str:
 
     for arr in (sample.ego_history, a.states, a.valid, a.types, a.size, sample.map.route):
         add(arr)
-    h.update(repr((a.tokens, sample.map.route_lane_ids, sample.meta.get("ego"))).encode())
+    h.update(repr((a.tokens, sample.map.route_lane_ids, sample.map.red_lights, sample.meta.get("ego"))).encode())
     for p in sample.map.polygons:
         h.update(f"{p.id}|{p.type}".encode())
         add(p.exterior)

@@ -25,6 +25,9 @@ class ScoringScene:
     areas: MapAreas
     centerline: np.ndarray  # (R, 2) the route centreline ego progress is measured along
     timestamp_us: int = 0  # t0; only the microsecond truncation of NAVSIM's time stamps depends on it
+    # (P, 2) rings of the on-route lane connectors whose light is red at t0: PDM-Closed stops at them; the
+    # scorer's own collision and TTC checks never look at them (NAVSIM skips its "red_light" tokens there)
+    red_lights: list[np.ndarray] = field(default_factory=list)
     centerline_line: shapely.LineString = field(init=False, repr=False)
     object_corners: np.ndarray = field(init=False, repr=False)  # (A, F, 4, 2)
     object_bounds: np.ndarray = field(init=False, repr=False)  # (A, F, 4) xmin, ymin, xmax, ymax

@@ -56,6 +56,7 @@ def _mirror_map(m: MapData) -> MapData:
                     speed_limit=lane.speed_limit) for lane in m.lanes],
         route=_negate(m.route, flip_y),
         route_lane_ids=list(m.route_lane_ids),
+        red_lights=list(m.red_lights),
     )
 
 
