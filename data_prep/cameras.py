@@ -168,7 +168,7 @@ class GroundLayer:
     surfaces: np.ndarray  # shapely Polygons of the drivable area
     surface_colours: list[tuple[int, int, int]]
     lines: np.ndarray  # shapely LineStrings of lane boundaries
-    lane_polygons: dict[str, list[shapely.Polygon]]  # lane / lane connector id -> its polygons
+    lane_rings: dict[str, list[np.ndarray]]  # lane / lane connector id -> its polygons' rings
 
     @staticmethod
     def from_map(map_data: MapData) -> GroundLayer:
@@ -181,18 +181,20 @@ class GroundLayer:
             surfaces=surfaces,
             surface_colours=[ROAD[p.type] for p in drivable],
             lines=_object_array([shapely.LineString(line) for line in lane_boundaries(map_data)]),
-            lane_polygons=_lane_polygons(map_data),
+            lane_rings=_lane_rings(map_data),
         )
 
     def red_lanes(self, red_lights: list[str]) -> np.ndarray:
-        return _object_array([poly for lane in red_lights for poly in self.lane_polygons.get(lane, [])])
+        """The polygons of the lanes in `red_lights` (made valid: they are drawn clipped to the camera's wedge)."""
+        rings = [ring for lane in red_lights for ring in self.lane_rings.get(lane, [])]
+        return _object_array([shapely.make_valid(shapely.Polygon(ring)) for ring in rings])
 
 
-def _lane_polygons(map_data: MapData) -> dict[str, list[shapely.Polygon]]:
-    out: dict[str, list[shapely.Polygon]] = {}
+def _lane_rings(map_data: MapData) -> dict[str, list[np.ndarray]]:
+    out: dict[str, list[np.ndarray]] = {}
     for p in map_data.polygons:
         if p.type in LANE_POLYGON_TYPES and len(p.exterior) >= 3:
-            out.setdefault(p.id, []).append(shapely.make_valid(shapely.Polygon(np.asarray(p.exterior, np.float64))))
+            out.setdefault(p.id, []).append(np.asarray(p.exterior, np.float64))
     return out
 
 

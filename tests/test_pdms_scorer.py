@@ -126,6 +126,12 @@ def test_pdm_closed_stops_at_a_red_light_on_its_route():
     # IDM towards a static obstacle whose near edge is x = 40: the front bumper ends short of it, braking
     # (from 10 m/s to under half of that; IDM comes to rest only after the 4 s)
     assert 30.0 < final[C.X] + front < 40.0 and final[C.VX] < 5.0
+    # a second red connector, in the other lane and with a ring of another length, changes nothing in lane 0
+    both = _junction(40.0)
+    both.map.polygons.append(MapPolygon("left", "LANE_CONNECTOR", np.array([[40, 2], [60, 2], [50, 5]], np.float32)))
+    both.map.route_lane_ids.append("left")
+    both.map.red_lights.append("left")
+    np.testing.assert_array_equal(Scorer().prepare(both).reference_states, stopped.reference_states)
     # a green light, or a red one off the route, is no obstacle: as on the free road (45 ... 52 m)
     for free in (_junction(40.0, red=False), _junction(40.0, on_route=False)):
         assert Scorer().prepare(free).reference_states[0, -1, C.X] > 45.0

@@ -176,7 +176,7 @@ def red_light_obstacles(scene: ScoringScene) -> np.ndarray:
     """(R,) polygons of the scene's red lights, less those the ego's t0 footprint lies wholly inside."""
     if not scene.red_lights:
         return np.zeros(0, object)
-    polygons = shapely.polygons([np.asarray(r, np.float64) for r in scene.red_lights])
+    polygons = np.array([shapely.Polygon(np.asarray(r, np.float64)) for r in scene.red_lights], dtype=object)
     corners, _ = ego_footprint(scene.ego_state, scene.ego.length, scene.ego.width, scene.ego.rear_axle_to_center)
     return polygons[~shapely.within(shapely.Polygon(corners), polygons)]
 
