@@ -10,7 +10,7 @@ import pytest
 import ray.cloudpickle
 import torch
 
-from data_prep.shards import DatasetWriter, encode_sample
+from data_prep.shards import DatasetWriter, encode_sample, read_manifest
 from pipeline.config import to_dict
 from pipeline.model.checkpoint import load_planner, read_checkpoint
 from pipeline.pdms import Scorer
@@ -163,6 +163,23 @@ def test_short_run_resumes_to_the_uninterrupted_run_and_loads_as_a_planner(world
     assert whole["test_after_sampled"] != whole["test_after"]
     lines = (root / "whole" / "steps.csv").read_text().splitlines()
     assert lines[0].startswith("step,reward_mean") and len(lines) == 4
+
+
+def test_the_rl_checkpoint_records_what_its_sft_run_and_its_rollouts_trained_on(world):
+    from pipeline.training.checkpoint import RUN_INFO
+    from pipeline.training.transfer import trained_on
+
+    root, data, sft = world
+    recorded = root / "sft_recorded.ckpt"  # the SFT checkpoint with the run record an SFT run writes
+    torch.save({**torch.load(sft, weights_only=True),
+                RUN_INFO: {"data": {"location": "data/elsewhere", "content_hash": "abc123"}, "mlflow_run_id": None}},
+               recorded)
+    rl_train.train(run_cfg(world, "recorded", "rl.steps=1", f"rl.checkpoint={recorded}"), rewards=ToyRewards())
+    content_hash = read_manifest(data)["content_hash"]
+    assert trained_on(str(root / "recorded" / "last.ckpt")) == [
+        {"location": "data/elsewhere", "content_hash": "abc123", "share": 1.0, "stage": "sft", "sources": None},
+        {"location": str(data), "content_hash": content_hash, "share": None, "stage": "rl", "sources": ["synthetic"]},
+    ]
 
 
 def sft_cfg_model(world):

@@ -85,3 +85,17 @@ def test_evaluating_on_the_training_folder_records_it_without_the_cross_dataset_
     assert metrics["data"]["evaluated_on"]["content_hash"] == metrics["data"]["trained_on"][0]["content_hash"]
     assert metrics["experts_off_grid"] == 0.0
     assert "Trained on" not in (tmp_path / "evaluate" / "table.md").read_text()
+
+
+def test_the_table_line_names_an_rl_checkpoint_s_folders_by_stage():
+    from pipeline.evaluation.report import cross_dataset, data_line
+
+    data = {"trained_on": [{"location": "data/a", "content_hash": "h1", "share": 1.0, "stage": "sft", "sources": ["a"]},
+                           {"location": "data/a", "content_hash": "h1", "share": None, "stage": "rl", "sources": None}],
+            "evaluated_on": {"location": "data/b", "content_hash": "h2", "sources": ["b"]}}
+    assert cross_dataset(data)
+    assert data_line(data, 0.25) == ("\nTrained on a (data/a, share 1); sources unknown (data/a, RL scenes); "
+                                     "evaluated on b (data/b); 25% of the evaluated experts leave the checkpoint's "
+                                     "token grid.\n")
+    data["evaluated_on"]["content_hash"] = "h1"  # the RL folder is the evaluated one: not a cross-dataset evaluation
+    assert not cross_dataset(data)

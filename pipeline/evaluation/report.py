@@ -63,8 +63,9 @@ def data_line(data: dict, off_grid: float) -> str:
     evaluated experts its token grid cannot express."""
     def named(folder: dict) -> str:
         sources = "+".join(folder["sources"]) if folder["sources"] is not None else "sources unknown"
-        share = f", share {folder['share']:g}" if "share" in folder else ""
-        return f"{sources} ({folder['location']}{share})"
+        share = f", share {folder['share']:g}" if folder.get("share") is not None else ""
+        stage = ", RL scenes" if folder.get("stage") == "rl" else ""
+        return f"{sources} ({folder['location']}{share}{stage})"
 
     trained = "; ".join(named(f) for f in data["trained_on"])
     return (f"\nTrained on {trained}; evaluated on {named(data['evaluated_on'])}; {100 * off_grid:.0f}% of the "

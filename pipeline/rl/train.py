@@ -71,7 +71,7 @@ from pipeline.rl.objective import (
 )
 from pipeline.rl.rollout import Rollouts, rollout_decode_config, sample_rollouts, transition_log_probs
 from pipeline.scene import Sample
-from pipeline.training.checkpoint import resume_checkpoint, start_fresh
+from pipeline.training.checkpoint import RL_RUN_INFO, RUN_INFO, resume_checkpoint, run_info, start_fresh
 
 RL_STATE = "rl_state"
 CHECKPOINT = "last.ckpt"
@@ -292,13 +292,14 @@ def check_resumable(saved: dict, cfg: Config, path: Path) -> None:
 
 
 def save_checkpoint(path: Path, policy: Planner, optimizer: torch.optim.Optimizer, config: dict,
-                    state: dict) -> None:
+                    state: dict, records: dict) -> None:
     """A planner checkpoint in the SFT layout (hyper_parameters.config, state_dict under `model.`), so that
-    load_planner and the evaluation stage read it, plus the RL state under `rl_state`."""
+    load_planner and the evaluation stage read it, plus the RL state under `rl_state` and `records`: what it
+    trained on (pipeline.training.checkpoint's sft_run and rl_run)."""
     buf = io.BytesIO()
     torch.save({"hyper_parameters": {"config": config},
                 "state_dict": {f"model.{k}": v for k, v in policy.state_dict().items()},
-                RL_STATE: {**state, "optimizer": optimizer.state_dict()}}, buf)
+                RL_STATE: {**state, "optimizer": optimizer.state_dict()}, **records}, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -343,6 +344,9 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
         raise ValueError(f"rl.steps={rl.steps}: the checkpoint {resume} is already at step {start}")
     policy_cfg = dataclasses.replace(cfg, model=model_cfg.model, tokens=model_cfg.tokens)  # the run, its policy
     config = to_dict(policy_cfg)
+    records = {RUN_INFO: run_info(sft_path),  # the SFT run's data, which the policy's weights started from
+               RL_RUN_INFO: {"data": {"location": cfg.data.out,
+                                      "content_hash": shards.read_manifest(cfg.data.out)["content_hash"]}}}
 
     with contextlib.ExitStack() as workers:
         pool = rewards if rewards is not None else workers.enter_context(RewardPool(cfg))
@@ -356,7 +360,7 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
             def save(step: int) -> None:
                 save_checkpoint(out / CHECKPOINT, policy, optimizer, config,
                                 {"step": step, "history": history, "test_before": test_before,
-                                 "reference": str(sft_path), "settings": resume_settings(cfg)})
+                                 "reference": str(sft_path), "settings": resume_settings(cfg)}, records)
 
             scenes = train_scenes(cfg.data.out, rl.seed, rl.shuffle_buffer, start * rl.scenes_per_step)
             steps = range(start, rl.steps)

@@ -1,5 +1,7 @@
 """What training adds to planner checkpoints (pipeline.model.checkpoint reads them): the `sft_run` record (the
-MLflow run id, the data folder and its manifest's content hash) and the checkpoint a `*.resume` setting names."""
+MLflow run id, the data folder and its manifest's content hash; an RL checkpoint carries its SFT checkpoint's), the
+`rl_run` record of an RL checkpoint (the folder its rollout scenes came from), and the checkpoint a `*.resume`
+setting names."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ from pipeline.errors import ConfigError
 from pipeline.model.checkpoint import read_checkpoint
 
 RUN_INFO = "sft_run"
+RL_RUN_INFO = "rl_run"
 
 
 def resume_checkpoint(resume: str, out: str | Path, last: str, setting: str,

@@ -2,7 +2,8 @@
 evaluated on the other.
 
     record = check_transfer("outputs/ngsim_route/sft/last.ckpt", "data/scenarionet", planner.spec)
-    record["trained_on"]      # [{location, content_hash, share, sources}]: data.out, or each folder of train.mix
+    record["trained_on"]      # [{location, content_hash, share, stage, sources}]: SFT's data.out, or each folder of
+                              # its train.mix; for an RL checkpoint also the folder of its rollout scenes
     record["evaluated_on"]    # {location, content_hash, sources}
 
 The checkpoint's run record (pipeline.training.checkpoint) names the folders it trained on by location and content
@@ -18,8 +19,9 @@ from __future__ import annotations
 from data_prep.compat import check_fits_model, check_same_cameras
 from data_prep.shards import read_manifest
 from pipeline.errors import DataError
+from pipeline.model.checkpoint import read_checkpoint
 from pipeline.model.spec import ModelSpec
-from pipeline.training.checkpoint import run_info
+from pipeline.training.checkpoint import RL_RUN_INFO, RUN_INFO
 
 
 def folder_record(location: str) -> dict:
@@ -29,10 +31,16 @@ def folder_record(location: str) -> dict:
 
 
 def trained_on(checkpoint: str) -> list[dict]:
-    """The folders the checkpoint's run trained on, each with its share of the train samples and, where the folder
-    is still there with the recorded content hash, its source names (None otherwise; [] without a run record)."""
-    data = run_info(checkpoint).get("data") or {}
+    """The folders the checkpoint's runs trained on: SFT's, each with its share of the SFT samples, then an RL
+    checkpoint's rollout folder (share None); each with its stage and, where the folder is still there with the
+    recorded content hash, its source names (None otherwise; [] without run records)."""
+    records = read_checkpoint(checkpoint, mmap=True)  # the records only: the weights stay on disk
+    data = (records.get(RUN_INFO) or {}).get("data") or {}
     folders = data.get("mix") or ([{**data, "share": 1.0}] if "location" in data else [])
+    folders = [{**f, "stage": "sft"} for f in folders]
+    rl = (records.get(RL_RUN_INFO) or {}).get("data")
+    if rl:
+        folders.append({**rl, "share": None, "stage": "rl"})
     out = []
     for folder in folders:
         try:
@@ -41,7 +49,7 @@ def trained_on(checkpoint: str) -> list[dict]:
             now = {"content_hash": None}
         same = now["content_hash"] == folder["content_hash"]
         out.append({"location": folder["location"], "content_hash": folder["content_hash"], "share": folder["share"],
-                    "sources": now["sources"] if same else None})
+                    "stage": folder["stage"], "sources": now["sources"] if same else None})
     return out
 
 
