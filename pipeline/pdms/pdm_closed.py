@@ -19,7 +19,7 @@ scored forecast: NAVSIM's collision and TTC checks skip its red-light tokens.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import shapely
@@ -123,45 +123,45 @@ def _idm_step(progress: np.ndarray, velocity: np.ndarray, lead: np.ndarray, targ
     return progress + C.DT * velocity, velocity + C.DT * accel
 
 
-@dataclass
 class Obstacles:
-    """What PDM-Closed's IDM can follow at one forecast frame: the forecast objects' boxes and the red lights."""
+    """What PDM-Closed's IDM can follow: the forecast objects that are not ignored, then the red lights (static, in
+    every frame). Speeds (ground speed along `heading`, 0 for static objects and red lights) and headings are the
+    t0 ones; boxes and progress points (whose projection on a path is the obstacle's progress) are per frame."""
 
-    polygons: np.ndarray  # (N,) shapely polygons
-    points: np.ndarray  # (N, 2) the point whose projection on the path is the obstacle's progress
-    speed: np.ndarray  # (N,) ground speed along `heading`; 0 for static objects and red lights
-    heading: np.ndarray  # (N,)
-
-    @staticmethod
-    def at_frame(objects: Objects, boxes: np.ndarray, frame: int, red_lights: np.ndarray) -> Obstacles:
-        """boxes (A,) are the objects' polygons at `frame`; ignored objects are left out."""
+    def __init__(self, objects: Objects, red_lights: np.ndarray):
         keep = np.flatnonzero(~objects.ignored)
         velocity = objects.velocity[keep, 0]
-        speed = np.where(objects.is_agent[keep], np.hypot(velocity[:, 0], velocity[:, 1]), 0.0)
-        red_points = shapely.get_coordinates(shapely.centroid(red_lights)).reshape(-1, 2)
-        return Obstacles(
-            polygons=np.concatenate([boxes[keep], red_lights]).astype(object),
-            points=np.concatenate([objects.poses[keep, frame, :2].reshape(-1, 2), red_points]),
-            speed=np.concatenate([speed, np.zeros(len(red_lights))]),
-            heading=np.concatenate([objects.poses[keep, 0, 2], np.zeros(len(red_lights))]),
-        )
+        moving = np.where(objects.is_agent[keep], np.hypot(velocity[:, 0], velocity[:, 1]), 0.0)
+        self.speed = np.concatenate([moving, np.zeros(len(red_lights))])
+        self.heading = np.concatenate([objects.poses[keep, 0, 2], np.zeros(len(red_lights))])
+        self._corners = objects.corners()[keep]  # (K, F, 4, 2)
+        self._centres = objects.poses[keep, :, :2]  # (K, F, 2)
+        self._red = red_lights
+        self._red_points = shapely.get_coordinates(shapely.centroid(red_lights)).reshape(-1, 2)
+
+    def at(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) polygons and (N, 2) progress points at `frame`."""
+        boxes = shapely.polygons(self._corners[:, frame]) if len(self._corners) else np.zeros(0, object)
+        points = np.concatenate([self._centres[:, frame], self._red_points])
+        return np.concatenate([boxes, self._red]).astype(object), points
 
 
-def _leading_agents(path: Path, corridor, obstacles: Obstacles, progress: np.ndarray, poses: np.ndarray,
+def _leading_agents(path: Path, corridor, obstacles: Obstacles, frame: int, progress: np.ndarray, poses: np.ndarray,
                     ego: EgoParams) -> np.ndarray:
-    """(B, 3) lead progress, velocity, rear length for proposals at `progress` / `poses` (B, 3). Without a
-    leader the gap is to the path's end."""
+    """(B, 3) lead progress, velocity, rear length for proposals at `progress` / `poses` (B, 3), the obstacles as
+    at `frame`. Without a leader the gap is to the path's end."""
     b = len(progress)
     out = np.zeros((b, 3))
     out[:, 0] = path.length
     out[:, 2] = ego.length / 2
-    candidates = np.flatnonzero(shapely.intersects(corridor, obstacles.polygons))
+    polygons, points = obstacles.at(frame)
+    candidates = np.flatnonzero(shapely.intersects(corridor, polygons))
     if len(candidates) == 0:
         return out
-    obj_progress = path.project(obstacles.points[candidates])
+    obj_progress = path.project(points[candidates])
     ego_corners, _ = ego_footprint(poses, ego.length, ego.width, ego.rear_axle_to_center)
     ego_polygons = shapely.polygons(ego_corners)
-    distances = shapely.distance(ego_polygons[:, None], obstacles.polygons[candidates][None, :])  # (B, K)
+    distances = shapely.distance(ego_polygons[:, None], polygons[candidates][None, :])  # (B, K)
     for i in range(b):
         ahead = np.flatnonzero(obj_progress > progress[i])
         if len(ahead) == 0:
@@ -185,11 +185,7 @@ def idm_proposals(scene: ScoringScene, paths: list[Path], speed_limit: float | N
                   forecast: Objects) -> np.ndarray:
     """The 15 proposals' poses, (len(paths) * 5, 41, 3): path-major, speed fraction minor."""
     targets = np.array(C.PDM_SPEED_FRACTIONS) * (speed_limit if speed_limit is not None else C.PDM_FALLBACK_SPEED)
-    corners = forecast.corners()
-    red_lights = red_light_obstacles(scene)
-    no_boxes = np.zeros(0, object)
-    obstacles = [Obstacles.at_frame(forecast, shapely.polygons(corners[:, f]) if len(forecast) else no_boxes, f,
-                                    red_lights) for f in range(forecast.frames)]
+    obstacles = Obstacles(forecast, red_light_obstacles(scene))
     rear_axle = scene.ego_state[:2]
     out = []
     for path in paths:
@@ -205,7 +201,7 @@ def idm_proposals(scene: ScoringScene, paths: list[Path], speed_limit: float | N
         shapely.prepare(corridor)
         for k in range(1, C.NUM_STATES):
             if k % C.PDM_LEAD_UPDATE_STEPS == 0:
-                lead = _leading_agents(path, corridor, obstacles[k], progress, poses[:, k - 1], scene.ego)
+                lead = _leading_agents(path, corridor, obstacles, k, progress, poses[:, k - 1], scene.ego)
             progress, velocity = _idm_step(progress, velocity, lead, targets)
             poses[:, k] = path.interpolate(progress)
         out.append(poses)
