@@ -305,6 +305,8 @@ def _local_map(global_map: MapData, idx: _SceneIndex, origin: np.ndarray, centre
 
 def _red_lights(scene: GlobalScene, t: int, map_data: MapData) -> list[str]:
     """The lanes of `map_data` whose light is red at timeline frame t."""
+    if not scene.red_lights:  # most sources record none
+        return []
     lanes = {ln.id for ln in map_data.lanes} | {p.id for p in map_data.polygons if p.type in LANE_POLYGON_TYPES}
     return sorted(k for k, red in scene.red_lights.items() if red[t] and k in lanes)
 

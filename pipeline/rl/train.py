@@ -71,7 +71,7 @@ from pipeline.rl.objective import (
 )
 from pipeline.rl.rollout import Rollouts, rollout_decode_config, sample_rollouts, transition_log_probs
 from pipeline.scene import Sample
-from pipeline.training.checkpoint import RL_RUN_INFO, RUN_INFO, resume_checkpoint, run_info, start_fresh
+from pipeline.training.checkpoint import RL_RUN_INFO, RUN_INFO, folder_record, resume_checkpoint, run_info, start_fresh
 
 RL_STATE = "rl_state"
 CHECKPOINT = "last.ckpt"
@@ -345,8 +345,7 @@ def train(cfg: Config, rewards: RewardSource | None = None, progress: bool = Fal
     policy_cfg = dataclasses.replace(cfg, model=model_cfg.model, tokens=model_cfg.tokens)  # the run, its policy
     config = to_dict(policy_cfg)
     records = {RUN_INFO: run_info(sft_path),  # the SFT run's data, which the policy's weights started from
-               RL_RUN_INFO: {"data": {"location": cfg.data.out,
-                                      "content_hash": shards.read_manifest(cfg.data.out)["content_hash"]}}}
+               RL_RUN_INFO: {"data": folder_record(cfg.data.out)}}
 
     with contextlib.ExitStack() as workers:
         pool = rewards if rewards is not None else workers.enter_context(RewardPool(cfg))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from data_prep.shards import read_manifest
 from pipeline.errors import ConfigError
 from pipeline.model.checkpoint import read_checkpoint
 
@@ -40,5 +41,10 @@ def start_fresh(out: str | Path, previous: list[Path], section: str, overwrite: 
 
 
 def run_info(path: str | Path) -> dict:
-    """The checkpoint's `sft_run` record ({} when it has none)."""
-    return dict(read_checkpoint(path).get(RUN_INFO) or {})
+    """The checkpoint's `sft_run` record ({} when it has none); the weights are mapped, not read."""
+    return dict(read_checkpoint(path, mmap=True).get(RUN_INFO) or {})
+
+
+def folder_record(location: str) -> dict:
+    """A prepared folder as the run records name it: its location and its manifest's content hash."""
+    return {"location": location, "content_hash": read_manifest(location)["content_hash"]}

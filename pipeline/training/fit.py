@@ -19,13 +19,12 @@ import lightning.pytorch as L
 import torch
 from lightning.pytorch.utilities import rank_zero_warn
 
-from data_prep.shards import read_manifest
 from pipeline.config import Config, TrainBackend, flat_params, to_dict
 from pipeline.errors import ConfigError
 from pipeline.io import atomic_write_json
 from pipeline.model.checkpoint import checkpoint_config, read_checkpoint
 from pipeline.training.callbacks import LossCurve, RunRecord, StepCheckpoints
-from pipeline.training.checkpoint import RUN_INFO, resume_checkpoint, start_fresh
+from pipeline.training.checkpoint import RUN_INFO, folder_record, resume_checkpoint, start_fresh
 from pipeline.training.datamodule import SFTDataModule
 from pipeline.training.module import PlannerModule
 
@@ -53,10 +52,9 @@ def resume_path(cfg: Config) -> Path | None:
 def data_record(cfg: Config) -> dict:
     """What the run trains on, for its checkpoints and metrics.json: data.out and its manifest's content hash, and
     with train.mix each folder of the mix, its content hash and share."""
-    data = {"location": cfg.data.out, "content_hash": read_manifest(cfg.data.out)["content_hash"]}
+    data = folder_record(cfg.data.out)
     if cfg.train.mix:
-        data["mix"] = [{"location": m.out, "content_hash": read_manifest(m.out)["content_hash"], "share": m.share}
-                       for m in cfg.train.mix]
+        data["mix"] = [{**folder_record(m.out), "share": m.share} for m in cfg.train.mix]
     return data
 
 
