@@ -370,6 +370,7 @@ stages:
       - decode
     outs:
       - ${export.out}/prompt.onnx
+      - ${export.out}/prefill.onnx
       - ${export.out}/actions.onnx
     metrics:
       - ${export.out}/parity.json:

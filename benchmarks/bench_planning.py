@@ -1,12 +1,11 @@
 """Planning latency per frame: decision - draft - reflect for one scene, for N_g = 1 and N_g = 6 goals.
 
-One frame = the prompt inputs already batched on the device -> prompt encoding (once) -> the goal pass ->
-top-k + NMS -> S_draft drafting steps -> K AutoEdit rounds -> poses. Greedy, decode settings from params.yaml
-(S_draft, K, top_k, NMS radius) unless overridden. Random weights: the work per frame does not depend on them
-(a fixed number of steps, no early exit). Reported: median and p90 wall time over the timed frames after a
-warm-up, and the median of each part: the prompt encoding, the goal pass with NMS, one action step over the
-frame's N_g rows. The ONNX export's prompt graph returns the goal logits (the merged prefill + goal), so its
-prompt encoding includes the goal pass and its "goal pass" part is the NMS alone.
+One frame = the prompt inputs already batched on the device -> the merged prefill + goal pass (once) -> top-k +
+NMS -> S_draft drafting steps -> K AutoEdit rounds -> poses. Greedy, decode settings from params.yaml (S_draft, K,
+top_k, NMS radius) unless overridden. Random weights: the work per frame does not depend on them (a fixed number of
+steps, no early exit). Reported: median and p90 wall time over the timed frames after a warm-up, and the median of
+each part: the prompt encoding alone, the goal pass on its own (an action pass over the fully masked block) with
+NMS, one action step over the frame's N_g rows.
 
 Measured with 1 thread and with torch's default thread count, for the torch planner and for its ONNX
 export under onnxruntime (pipeline.deploy; onnxruntime's intra-op threads set to the same count). Run:
@@ -63,7 +62,7 @@ def measure(planner, inputs, cfg, frames: int, warmup: int) -> dict:
             tokens = torch.full((n_goals, ACTION_TOKENS), planner.tokenizer.mask_id)
 
             def frame() -> None:
-                plans = plan_cached(planner, planner.encode_prompt(inputs), decode)
+                plans = plan_cached(planner, planner.encode_prompt_with_goal(inputs), decode)
                 planner.tokenizer.to_poses(plans.final_tokens)
 
             def goals() -> None:

@@ -129,7 +129,7 @@ def compiled_row(planner, inputs, full_cfg, lite_cfg, carried, reference, asd: d
         compiled = CompiledPlanner(planner)
 
         def full() -> Plans:
-            return plan_cached(compiled, compiled.encode_prompt(inputs), full_cfg)
+            return plan_cached(compiled, compiled.encode_prompt_with_goal(inputs), full_cfg)
 
         def lite() -> None:
             lite_plan(compiled, compiled.encode_prompt(inputs), carried, lite_cfg)

@@ -3,7 +3,7 @@
     python -m stages.export [recipe.yaml ...] [key=value ...]
                             e.g. export.checkpoint=outputs/rl/last.ckpt export.out=outputs/export_rl
 
-Writes prompt.onnx and actions.onnx (pipeline.deploy), then, on export.runtime (onnxruntime's CPU, CUDA or
+Writes prompt.onnx, prefill.onnx and actions.onnx (pipeline.deploy), then, on export.runtime (onnxruntime's CPU, CUDA or
 TensorRT FP16 provider; auto: the fastest this machine has, each one it lacks named with the reason):
 
 - parity.json: the largest logit and K/V differences and the shares of identical goals, drafts and final plans
@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> None:
     parity = parity_report(planner, runtime, first(ex.check_scenes),
                            dataclasses.replace(cfg.decode, n_goals=ex.n_goals))
     parity.update(on, seconds=time.perf_counter() - start,
-                  bytes={p.name: p.stat().st_size for p in (files.prompt, files.actions)})
+                  bytes={p.name: p.stat().st_size for p in files.files})
     latency = latency_report(runtime, first(ex.latency_scenes or ex.check_scenes), cfg.decode, ex.latency_warmup,
                              ex.latency_rounds)
     latency.update(on, judged_on=JUDGED_QUANTILE, budget_ms=dict(ex.latency_budget_ms))
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     for key, value in (parity | {"latency": latency}).items():
         print(f"{key}: {value}")
     print(f"-> {out}", file=sys.stderr)
-    _log_run(cfg, parity, latency, [files.prompt, files.actions, out / PARITY_FILE, out / LATENCY_FILE])
+    _log_run(cfg, parity, latency, [*files.files, out / PARITY_FILE, out / LATENCY_FILE])
     with exit_on((BudgetError,), code=MISSED_STATUS):
         if parity["missed"] or latency["missed"]:
             raise BudgetError("; ".join(parity["missed"] + latency["missed"]))

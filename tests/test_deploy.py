@@ -1,8 +1,9 @@
-"""The ONNX export: the two graphs reproduce the torch planner's cached path (any batch, rows fanned out, with
-and without route tokens; the prompt graph's goal logits those of torch's separate goal pass), plans decoded
-through onnxruntime equal the torch plans under both schedules, the parity report sees a mismatch in full and lite
-frames, the runtimes this machine lacks are named with the reason, and the export stage writes and logs what it
-says, then fails on a missed tolerance or latency budget."""
+"""The ONNX export: the three graphs reproduce the torch planner's cached path (any batch, rows fanned out, with
+and without route tokens; the prompt graph's goal logits those of torch's separate goal pass, the prefill graph's
+K/V without them), plans decoded through onnxruntime equal the torch plans under both schedules, the latency
+check runs full frames on the prompt graph and lite frames on the prefill graph, the parity report sees a mismatch
+in full and lite frames, the runtimes this machine lacks are named with the reason, and the export stage writes
+and logs what it says, then fails on a missed tolerance or latency budget."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from pipeline.decode.schedules import StreamPlanner
 from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
 from pipeline.deploy.checks import parity_misses
 from pipeline.deploy.graphs import example_inputs
+from pipeline.deploy.latency import latency_report
 from pipeline.deploy.runtime import CPU, CUDA, TENSORRT, pick_runtime, runtimes
 from pipeline.errors import ConfigError
 from pipeline.model.planner import Planner
@@ -55,10 +57,13 @@ def test_graphs_give_the_planners_kv_and_logits_for_any_batch_and_row_map(export
         for scenes_, fan_out in ((1, 1), (3, 4)):  # traced with 2 scenes x 3 rows each
             inputs = example_inputs(planner, scenes_)
             inputs = replace(inputs, instruction=inputs.instruction.index_fill(1, torch.tensor([4, 5]), 0))  # padding
-            ref, got = planner.encode_prompt(inputs), runtime.encode_prompt(inputs)
-            for a, b in zip(ref.keys + ref.values, got.keys + got.values):
-                torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
-            assert torch.equal(got.prompt_valid, ref.prompt_valid) and not got.prompt_valid.all()
+            ref = planner.encode_prompt(inputs)
+            got, prefill = runtime.encode_prompt_with_goal(inputs), runtime.encode_prompt(inputs)
+            for cache in (got, prefill):
+                for a, b in zip(ref.keys + ref.values, cache.keys + cache.values):
+                    torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
+                assert torch.equal(cache.prompt_valid, ref.prompt_valid) and not cache.prompt_valid.all()
+            assert prefill.goal_logits is None  # the lite frame's prompt pass carries no masked block
             rows = torch.arange(scenes_).repeat_interleave(fan_out).flip(0)
             tokens = torch.randint(0, planner.tokenizer.mask_id + 1, (len(rows), ACTION_TOKENS),
                                    generator=torch.Generator().manual_seed(scenes_))
@@ -98,9 +103,33 @@ def test_asd_streams_through_onnxruntime_equal_the_torch_streams(exported):
     inputs = example_inputs(planner, len(frames))
     asd = replace(DECODE, schedule=Schedule.asd)
     ref = StreamPlanner(planner, asd).plan(frames, planner.encode_prompt(inputs))
-    got = StreamPlanner(runtime, asd).plan(frames, runtime.encode_prompt(inputs))
+    got = StreamPlanner(runtime, asd).plan(frames, runtime.encode_prompt_with_goal(inputs))
     assert ref.kinds == got.kinds == ("full", "lite", "full", "lite")
     assert torch.equal(got.drafted, ref.drafted) and torch.equal(got.final, ref.final)
+
+
+class _Counting(OnnxPlanner):
+    """Records which prompt graph each frame runs."""
+
+    calls: list[str]
+
+    def encode_prompt(self, inputs):
+        self.calls.append("prefill")
+        return super().encode_prompt(inputs)
+
+    def encode_prompt_with_goal(self, inputs):
+        self.calls.append("prompt")
+        return super().encode_prompt_with_goal(inputs)
+
+
+def test_latency_runs_full_frames_on_the_prompt_graph_and_lite_frames_on_the_prefill_graph(exported):
+    """A lite frame skips the decision (paper Table 4), so its prompt pass is the one without the goal."""
+    planner, out = exported
+    runtime = _Counting.load(out, planner.spec, planner.tokenizer)
+    runtime.calls = []
+    report = latency_report(runtime, example_inputs(planner, 2), DECODE, warmup=1, rounds=2)
+    assert report["frames_per_kind"] == 4
+    assert runtime.calls == ["prompt", "prefill"] * 5  # the warm-up frame pair, then 2 rounds x 2 scenes
 
 
 class _Shifted(OnnxPlanner):
@@ -116,6 +145,7 @@ def test_parity_report_measures_the_gap_and_sees_a_mismatch(exported):
     report = parity_report(planner, OnnxPlanner.load(out, planner.spec, planner.tokenizer), inputs, DECODE)
     assert report["scenes"] == 3 and report["n_goals"] == 3 and report["same_vocabulary_support"]
     assert report["action_logits_max_abs_diff"] < 1e-4 and report["prompt_kv_max_abs_diff"] < 1e-4
+    assert report["lite_prompt_kv_max_abs_diff"] < 1e-4
     assert report["goal_from_prompt_graph"] and report["goal_logits_max_abs_diff"] < 1e-4
     assert report["final_tokens_equal"] == report["drafted_tokens_equal"] == report["goals_equal"] == 1.0
     assert report["final_plans_equal"] == 1.0 and report["final_waypoint_max_diff_m"] == 0.0
@@ -142,7 +172,7 @@ def test_parity_report_measures_the_gap_and_sees_a_mismatch(exported):
 
 def test_export_writes_whole_files_and_refuses_a_training_planner(exported, tmp_path):
     planner, out = exported
-    assert sorted(p.name for p in out.iterdir()) == ["actions.onnx", "prompt.onnx"]  # no .tmp left behind
+    assert sorted(p.name for p in out.iterdir()) == ["actions.onnx", "prefill.onnx", "prompt.onnx"]  # no .tmp
     with pytest.raises(ValueError, match="eval"):
         export_onnx(small_planner(tokens=SCENE_TOKENS).train(), tmp_path)
 
@@ -205,7 +235,10 @@ def test_loading_checks_the_folder_and_the_models_route_setting(exported, tmp_pa
     stale.graph.output.remove(goal)
     onnx.save(stale, str(tmp_path / "prompt.onnx"))
     shutil.copy(out / "actions.onnx", tmp_path / "actions.onnx")
-    with pytest.raises(ValueError, match="goal_logits.*export again"):
+    with pytest.raises(FileNotFoundError, match="prefill.onnx.*stages.export"):  # from before the prefill graph
+        OnnxPlanner.load(tmp_path, planner.spec, planner.tokenizer)
+    shutil.copy(out / "prefill.onnx", tmp_path / "prefill.onnx")
+    with pytest.raises(ValueError, match="prompt.onnx: expected outputs.*goal_logits.*export again"):
         OnnxPlanner.load(tmp_path, planner.spec, planner.tokenizer)
 
 
@@ -231,7 +264,8 @@ def test_stage_exports_a_checkpoint_checks_and_times_it_on_test_scenes_and_logs_
     report = json.loads((out / "parity.json").read_text())
     assert report["scenes"] == 3 and report["n_goals"] == 2  # the test split holds 3 of the 4 scenes
     assert report["final_plans_equal"] == report["lite_plans_equal"] == 1.0 and report["missed"] == []
-    assert report["bytes"]["prompt.onnx"] == (out / "prompt.onnx").stat().st_size
+    assert report["bytes"] == {name: (out / name).stat().st_size for name in ("prompt.onnx", "prefill.onnx",
+                                                                           "actions.onnx")}
     assert report["runtime"] == "cpu" and report["providers"] == ["CPUExecutionProvider"]
     latency = json.loads((out / "latency.json").read_text())
     assert latency["scenes"] == 3 and latency["frames_per_kind"] == 6 and latency["missed"] == []
@@ -252,7 +286,8 @@ def test_stage_exports_a_checkpoint_checks_and_times_it_on_test_scenes_and_logs_
     assert runs["metrics.export/final_tokens_equal"][0] == 1.0
     assert runs["metrics.export/latency/full_ms/p90"][0] == latency["full_ms"]["p90"]
     artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(runs["run_id"][0], "onnx")}
-    assert artifacts == {"onnx/prompt.onnx", "onnx/actions.onnx", "onnx/parity.json", "onnx/latency.json"}
+    assert artifacts == {"onnx/prompt.onnx", "onnx/prefill.onnx", "onnx/actions.onnx", "onnx/parity.json",
+                         "onnx/latency.json"}
 
     capsys.readouterr()
     for bad in ("export.check_scenes=0", f"export.checkpoint={tmp_path / 'missing.ckpt'}"):

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.config import DecodeConfig
-from pipeline.decode.plan import plan
+from pipeline.decode.plan import plan, plan_cached
 from pipeline.deploy.compiled import CompiledPlanner
 from pipeline.deploy.cost import Accelerator, FrameCost, counted
 from pipeline.deploy.graphs import example_inputs
@@ -45,5 +45,10 @@ def test_the_compiled_cached_path_plans_what_the_planner_plans():
     # the eager backend traces each pass as torch.compile does (fullgraph: no graph break), without compiling
     compiled = CompiledPlanner(planner, backend="eager", fullgraph=True)
     with torch.no_grad():
-        ref, got = plan(planner, inputs, decode), plan(compiled, inputs, decode)
-    assert torch.equal(got.goals.tokens, ref.goals.tokens) and torch.equal(got.final_tokens, ref.final_tokens)
+        ref = plan(planner, inputs, decode)
+        merged = plan_cached(compiled, compiled.encode_prompt_with_goal(inputs), decode)  # a full frame
+        prefill = compiled.encode_prompt(inputs)  # a lite frame's prompt pass: no goal logits
+        alone = plan_cached(compiled, prefill, decode)
+    assert prefill.goal_logits is None
+    for got in (merged, alone):
+        assert torch.equal(got.goals.tokens, ref.goals.tokens) and torch.equal(got.final_tokens, ref.final_tokens)

@@ -1,10 +1,12 @@
-"""The planner's cached path as two exportable modules, and their export to ONNX (torch.onnx, dynamo exporter).
+"""The planner's cached path as three exportable modules, and their export to ONNX (torch.onnx, dynamo exporter).
 
-`prompt` is the merged prefill + goal pass (Planner.encode_prompt_with_goal): the fully masked action block rides
-along with the prompt, so the graph also returns the goal pass's logits and the goal posterior costs no `actions`
-run. Both graphs take a dynamic batch: scenes for `prompt`, action rows for `actions` (rows may repeat a scene, as
-plan() fans each scene out to N_g goals x I drafts). Each layer's K/V travel stacked, (layers, B, heads, P,
-d_head), so the graph signature does not depend on the depth.
+`prompt` is the merged prefill + goal pass of a full frame (Planner.encode_prompt_with_goal): the fully masked
+action block rides along with the prompt, so the graph also returns the goal pass's logits and the goal posterior
+costs no `actions` run. `prefill` is the prompt alone (Planner.encode_prompt), for an ASD lite frame, which skips
+the decision (paper Table 4: its prefill drops the goal). The graphs take a dynamic batch: scenes for `prompt` and
+`prefill`, action rows for `actions` (rows may repeat a scene, as plan() fans each scene out to N_g goals x I
+drafts). Each layer's K/V travel stacked, (layers, B, heads, P, d_head), so the graph signature does not depend on
+the depth.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ from pipeline.model.spec import N_CAMERAS, N_FRAMES
 from pipeline.scene import HISTORY_STEPS
 from pipeline.tokens import ACTION_TOKENS
 
-PROMPT_FILE, ACTIONS_FILE = "prompt.onnx", "actions.onnx"
+PROMPT_FILE, PREFILL_FILE, ACTIONS_FILE = "prompt.onnx", "prefill.onnx", "actions.onnx"
 PROMPT_OUTPUTS = ("keys", "values", "prompt_valid", "goal_logits")
+PREFILL_OUTPUTS = PROMPT_OUTPUTS[:3]
 ACTION_INPUTS = ("keys", "values", "prompt_valid", "action_tokens", "rows")
 
 
@@ -33,17 +36,19 @@ def prompt_input_names(route_points: int) -> tuple[str, ...]:
 
 
 class PromptGraph(nn.Module):
-    """(cameras, instruction, ego[, route, route_valid]) -> stacked prompt keys, values, prompt validity and the
-    goal logits (B, 16, V) of a fully masked action block."""
+    """(cameras, instruction, ego[, route, route_valid]) -> stacked prompt keys, values, prompt validity and, with
+    `goal`, the goal logits (B, 16, V) of a fully masked action block."""
 
-    def __init__(self, planner: Planner):
+    def __init__(self, planner: Planner, goal: bool):
         super().__init__()
-        self.planner = planner
+        self.planner, self.goal = planner, goal
 
     def forward(self, cameras: torch.Tensor, instruction: torch.Tensor, ego: torch.Tensor,
                 route: torch.Tensor | None = None, route_valid: torch.Tensor | None = None):
-        cache = self.planner.encode_prompt_with_goal(PlannerInputs(cameras, instruction, ego, route, route_valid))
-        return torch.stack(cache.keys), torch.stack(cache.values), cache.prompt_valid, cache.goal_logits
+        inputs = PlannerInputs(cameras, instruction, ego, route, route_valid)
+        cache = self.planner.encode_prompt_with_goal(inputs) if self.goal else self.planner.encode_prompt(inputs)
+        kv = torch.stack(cache.keys), torch.stack(cache.values), cache.prompt_valid
+        return (*kv, cache.goal_logits) if self.goal else kv
 
 
 class ActionGraph(nn.Module):
@@ -62,7 +67,12 @@ class ActionGraph(nn.Module):
 @dataclass(frozen=True)
 class ExportedGraphs:
     prompt: Path
+    prefill: Path
     actions: Path
+
+    @property
+    def files(self) -> tuple[Path, ...]:
+        return self.prompt, self.prefill, self.actions
 
 
 def example_inputs(planner: Planner, scenes: int = 2) -> PlannerInputs:
@@ -90,7 +100,8 @@ def _export(module: nn.Module, args: tuple, names: tuple[str, ...], outputs: tup
 
 @torch.no_grad()
 def export_onnx(planner: Planner, out: str | Path) -> ExportedGraphs:
-    """Write out/prompt.onnx and out/actions.onnx for this planner (moved to the CPU in eval mode for tracing)."""
+    """Write out/prompt.onnx, out/prefill.onnx and out/actions.onnx for this planner (moved to the CPU in eval mode
+    for tracing)."""
     if planner.training:
         raise ValueError("export_onnx: expected planner.eval() (dropout would be traced into the graphs)")
     out = Path(out)
@@ -100,10 +111,10 @@ def export_onnx(planner: Planner, out: str | Path) -> ExportedGraphs:
     names = prompt_input_names(planner.spec.route_points)
     prompt_args = tuple(getattr(inputs, n) for n in names)
     scenes, rows_dim = torch.export.Dim("scenes", min=1), torch.export.Dim("action_rows", min=1)
-    files = ExportedGraphs(out / PROMPT_FILE, out / ACTIONS_FILE)
-    _export(PromptGraph(planner), prompt_args, names, PROMPT_OUTPUTS, tuple({0: scenes} for _ in names),
-            files.prompt)
-    keys, values, valid, _ = PromptGraph(planner)(*prompt_args)
+    files = ExportedGraphs(out / PROMPT_FILE, out / PREFILL_FILE, out / ACTIONS_FILE)
+    for goal, outputs, path in ((True, PROMPT_OUTPUTS, files.prompt), (False, PREFILL_OUTPUTS, files.prefill)):
+        _export(PromptGraph(planner, goal), prompt_args, names, outputs, tuple({0: scenes} for _ in names), path)
+    keys, values, valid = PromptGraph(planner, goal=False)(*prompt_args)
     rows = torch.arange(inputs.batch_size).repeat_interleave(3)
     tokens = torch.full((len(rows), ACTION_TOKENS), planner.tokenizer.mask_id)
     _export(ActionGraph(planner), (keys, values, valid, tokens, rows), ACTION_INPUTS, ("logits",),

@@ -1,7 +1,7 @@
-"""Per-frame latency of a planner as an ASD stream runs it: each scene, one at a time, a full-step frame (prompt
-encoding, with the goal logits where the planner's prompt pass gives them, as the exported graph does; decision -
-draft - reflect) then a lite-step frame (prompt encoding, the full frame's plan carried,
-1 + decode.lite_k_edit steps), and the mean of the two, which is an alternating stream's latency per frame."""
+"""Per-frame latency of a planner as an ASD stream runs it: each scene, one at a time, a full-step frame (the merged
+prefill + goal, then decision - draft - reflect) then a lite-step frame (the prompt alone, the full frame's plan
+carried, 1 + decode.lite_k_edit steps), and the mean of the two, which is an alternating stream's latency per
+frame."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import torch
 from pipeline.config import DecodeConfig, ExportConfig
 from pipeline.decode.asd import lite_plan
 from pipeline.decode.plan import plan_cached
-from pipeline.decode.protocol import CachedPlanner
 from pipeline.deploy.parity import carried_standing_still
+from pipeline.deploy.protocol import DeployedPlanner
 from pipeline.model.inputs import PlannerInputs
 from pipeline.provenance import machine_record
 
@@ -28,7 +28,7 @@ def _quantiles(ms: list[float]) -> dict[str, float]:
 
 
 @torch.no_grad()
-def latency_report(runtime: CachedPlanner, inputs: PlannerInputs, decode: DecodeConfig, warmup: int,
+def latency_report(runtime: DeployedPlanner, inputs: PlannerInputs, decode: DecodeConfig, warmup: int,
                    rounds: int) -> dict:
     """Milliseconds per frame over `rounds` passes over the scenes of `inputs`, after `warmup` full and lite frames
     (first runs allocate and pick kernels); p50, p90, p99 and the mean of each frame kind and of their average."""
@@ -36,7 +36,7 @@ def latency_report(runtime: CachedPlanner, inputs: PlannerInputs, decode: Decode
     scenes = [inputs.select(torch.tensor([i])) for i in range(inputs.batch_size)]
 
     def full(scene: PlannerInputs) -> torch.Tensor:
-        return plan_cached(runtime, runtime.encode_prompt(scene), decode).final_tokens[:, 0, 0]
+        return plan_cached(runtime, runtime.encode_prompt_with_goal(scene), decode).final_tokens[:, 0, 0]
 
     def lite(scene: PlannerInputs, previous: torch.Tensor) -> None:
         lite_plan(runtime, runtime.encode_prompt(scene), carried_standing_still(runtime.tokenizer, previous), decode)

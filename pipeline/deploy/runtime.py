@@ -15,7 +15,15 @@ import numpy as np
 import torch
 
 from pipeline.config import ExportConfig
-from pipeline.deploy.graphs import ACTION_INPUTS, ACTIONS_FILE, PROMPT_FILE, PROMPT_OUTPUTS, prompt_input_names
+from pipeline.deploy.graphs import (
+    ACTION_INPUTS,
+    ACTIONS_FILE,
+    PREFILL_FILE,
+    PREFILL_OUTPUTS,
+    PROMPT_FILE,
+    PROMPT_OUTPUTS,
+    prompt_input_names,
+)
 from pipeline.errors import ConfigError
 from pipeline.model.inputs import PlannerInputs
 from pipeline.model.kv import PromptCache
@@ -98,20 +106,25 @@ def _session(path: Path, threads: int, providers: tuple = (CPU_PROVIDER,)):
 
 
 class OnnxPlanner:
-    """The cached path of an exported planner (pipeline.decode.protocol.CachedPlanner), run by onnxruntime."""
+    """The cached path of an exported planner (pipeline.deploy.protocol.DeployedPlanner), run by onnxruntime: the
+    prompt graph for full frames (encode_prompt_with_goal), the prefill graph for frames that need no goal
+    (encode_prompt), the action graph for every action pass."""
 
-    def __init__(self, prompt_session, action_session, spec: ModelSpec, tokenizer: TrajectoryTokenizer):
-        self.prompt_session, self.action_session = prompt_session, action_session
+    def __init__(self, prompt_session, prefill_session, action_session, spec: ModelSpec,
+                 tokenizer: TrajectoryTokenizer):
+        self.prompt_session, self.prefill_session, self.action_session = prompt_session, prefill_session, action_session
         self.spec, self.tokenizer = spec, tokenizer
         self.prompt_inputs = prompt_input_names(spec.route_points)
-        got = tuple(i.name for i in prompt_session.get_inputs())
-        if got != self.prompt_inputs:
-            raise ValueError(f"{PROMPT_FILE}: expected inputs {self.prompt_inputs} for model.route_points="
-                             f"{spec.route_points}, the graph has {got} (exported from another model?)")
-        outputs = tuple(o.name for o in prompt_session.get_outputs())
-        if outputs != PROMPT_OUTPUTS:
-            raise ValueError(f"{PROMPT_FILE}: expected outputs {PROMPT_OUTPUTS}, the graph has {outputs} (exported "
-                             "before the merged prefill + goal? export again)")
+        for file, session, outputs in ((PROMPT_FILE, prompt_session, PROMPT_OUTPUTS),
+                                       (PREFILL_FILE, prefill_session, PREFILL_OUTPUTS)):
+            got = tuple(i.name for i in session.get_inputs())
+            if got != self.prompt_inputs:
+                raise ValueError(f"{file}: expected inputs {self.prompt_inputs} for model.route_points="
+                                 f"{spec.route_points}, the graph has {got} (exported from another model?)")
+            got = tuple(o.name for o in session.get_outputs())
+            if got != outputs:
+                raise ValueError(f"{file}: expected outputs {outputs}, the graph has {got} (exported by an earlier "
+                                 "version? export again)")
 
     @classmethod
     def load(cls, folder: str | Path, spec: ModelSpec, tokenizer: TrajectoryTokenizer,
@@ -119,8 +132,8 @@ class OnnxPlanner:
         """The graphs in `folder` (export_onnx's files); `threads` onnxruntime intra-op threads, 0 = its default;
         `providers` a Runtime's (the CPU's by default)."""
         folder = Path(folder)
-        return cls(_session(folder / PROMPT_FILE, threads, providers),
-                   _session(folder / ACTIONS_FILE, threads, providers), spec, tokenizer)
+        return cls(*(_session(folder / name, threads, providers) for name in (PROMPT_FILE, PREFILL_FILE, ACTIONS_FILE)),
+                   spec, tokenizer)
 
     @property
     def providers(self) -> list[str]:
@@ -128,16 +141,24 @@ class OnnxPlanner:
         return self.action_session.get_providers()
 
     def encode_prompt(self, inputs: PlannerInputs) -> PromptCache:
-        """The merged prefill + goal: the cache carries the goal logits, which the goal posterior reads
-        (pipeline.decode.protocol.goal_log_posterior) instead of an action pass."""
+        """The prompt alone (the prefill graph): a cache without goal logits."""
+        return PromptCache(*self._run(self.prefill_session, inputs))
+
+    def encode_prompt_with_goal(self, inputs: PlannerInputs) -> PromptCache:
+        """The merged prefill + goal (the prompt graph): the cache carries the goal logits, which the goal posterior
+        reads (pipeline.decode.protocol.goal_log_posterior) instead of an action pass."""
+        return PromptCache(*self._run(self.prompt_session, inputs))
+
+    def _run(self, session, inputs: PlannerInputs) -> tuple:
+        """(stacked keys, stacked values, validity[, goal logits]) -> (keys per layer, values per layer, ...)."""
         feed = {name: getattr(inputs, name) for name in self.prompt_inputs}
         missing = [n for n, v in feed.items() if v is None]
         if missing:
-            raise ValueError(f"encode_prompt: the exported prompt graph needs {missing} (model.route_points="
+            raise ValueError(f"encode_prompt: the exported prompt graphs need {missing} (model.route_points="
                              f"{self.spec.route_points})")
-        keys, values, valid, goal = (torch.from_numpy(a) for a in
-                                     self.prompt_session.run(None, {n: v.cpu().numpy() for n, v in feed.items()}))
-        return PromptCache(tuple(keys), tuple(values), valid, goal)
+        keys, values, *rest = (torch.from_numpy(a) for a in
+                               session.run(None, {n: v.cpu().numpy() for n, v in feed.items()}))
+        return tuple(keys), tuple(values), *rest
 
     def action_logits(self, cache: PromptCache, action_tokens: torch.Tensor,
                       rows: torch.Tensor | None = None) -> torch.Tensor:
