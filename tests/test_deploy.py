@@ -177,6 +177,31 @@ def test_export_writes_whole_files_and_refuses_a_training_planner(exported, tmp_
         export_onnx(small_planner(tokens=SCENE_TOKENS).train(), tmp_path)
 
 
+def test_a_planner_too_large_for_one_onnx_file_keeps_its_weights_beside_each_graph(monkeypatch, tmp_path):
+    """The paper-size planner's fp32 weights pass onnx's 2 GB limit on one file; a small one stands in for it by
+    lowering the limit. A later export that fits inline removes the weights files it no longer uses."""
+    import onnx
+
+    from pipeline.deploy import graphs
+
+    planner = small_planner(tokens=SCENE_TOKENS)
+    monkeypatch.setattr(graphs, "WEIGHTS_INLINE_MAX_BYTES", 0)
+    files = export_onnx(planner, tmp_path)
+    graph_names = ["actions.onnx", "prefill.onnx", "prompt.onnx"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(graph_names + [f"{g}.data" for g in graph_names])
+    assert sorted(p.name for p in files.files) == sorted(p.name for p in tmp_path.iterdir())
+    located = {entry.value for tensor in onnx.load(str(files.prompt), load_external_data=False).graph.initializer
+               for entry in tensor.external_data if entry.key == "location"}
+    assert located == {"prompt.onnx.data"}  # named relative to the graph, not the staging folder
+    runtime = OnnxPlanner.load(tmp_path, planner.spec, planner.tokenizer)
+    inputs = example_inputs(planner, 2)
+    ref, got = plan(planner, inputs, DECODE), plan(runtime, inputs, DECODE)
+    assert torch.equal(got.final_tokens, ref.final_tokens)
+    monkeypatch.undo()
+    export_onnx(planner, tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == graph_names
+
+
 def test_runtimes_this_machine_lacks_are_named_with_the_reason(monkeypatch, tmp_path):
     import onnxruntime
 

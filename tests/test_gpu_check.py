@@ -12,7 +12,7 @@ from benchmarks import gpu_check
 
 
 def test_every_part_is_recorded_and_a_failing_one_does_not_stop_the_rest(tmp_path, monkeypatch):
-    def broken(device):
+    def broken(device, model):
         raise RuntimeError("a part that breaks")
 
     monkeypatch.setitem(gpu_check.PARTS, "broken", broken)
@@ -21,6 +21,7 @@ def test_every_part_is_recorded_and_a_failing_one_does_not_stop_the_rest(tmp_pat
     gpu_check.main(["--out", str(out), "--device", "cpu", "--parts",
                     "environment,broken,planner,fused_unmasking,onnxruntime"])
     report = json.loads(out.read_text())
+    assert report["model"] == "tiny"
     assert report["broken"]["ok"] is False and "a part that breaks" in report["broken"]["failed"]
     assert report["environment"]["ok"] and report["environment"]["torch"] == torch.__version__
     planner = report["planner"]  # the CPU against itself: the same plans

@@ -12,6 +12,7 @@ the depth.
 from __future__ import annotations
 
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,9 @@ from pipeline.tokens import ACTION_TOKENS
 PROMPT_FILE, PREFILL_FILE, ACTIONS_FILE = "prompt.onnx", "prefill.onnx", "actions.onnx"
 PROMPT_OUTPUTS = ("keys", "values", "prompt_valid", "goal_logits")
 PREFILL_OUTPUTS = PROMPT_OUTPUTS[:3]
+# Weights past this many bytes are kept beside the graph (weights_file), under onnx's 2 GB limit on one file and
+# under torch.onnx's own switch to external data (1.5 GB), so this rule alone decides.
+WEIGHTS_INLINE_MAX_BYTES = 1 << 30
 ACTION_INPUTS = ("keys", "values", "prompt_valid", "action_tokens", "rows")
 
 
@@ -72,7 +76,15 @@ class ExportedGraphs:
 
     @property
     def files(self) -> tuple[Path, ...]:
-        return self.prompt, self.prefill, self.actions
+        """The graphs and, for a graph whose weights are kept beside it, its weights file."""
+        return tuple(p for graph in (self.prompt, self.prefill, self.actions)
+                     for p in (graph, weights_file(graph)) if p.exists())
+
+
+def weights_file(graph: Path) -> Path:
+    """Where a graph too large for one ONNX file keeps its weights (ONNX external data: onnx's protobuf files stop
+    at 2 GB, and the paper-size planner's fp32 weights pass that)."""
+    return graph.with_name(graph.name + ".data")
 
 
 def example_inputs(planner: Planner, scenes: int = 2) -> PlannerInputs:
@@ -91,11 +103,20 @@ def example_inputs(planner: Planner, scenes: int = 2) -> PlannerInputs:
 
 def _export(module: nn.Module, args: tuple, names: tuple[str, ...], outputs: tuple[str, ...], dynamic: tuple,
             path: Path) -> None:
-    """Export to a temporary file beside `path`, then rename: an interrupted export leaves no half-written graph."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.onnx.export(module, args, str(tmp), input_names=list(names), output_names=list(outputs), dynamo=True,
-                      dynamic_shapes=dynamic, external_data=False, verbose=False)
-    os.replace(tmp, path)
+    """Export into a fresh folder beside `path`, then move the files in: an interrupted export leaves no
+    half-written graph. A planner whose weights pass WEIGHTS_INLINE_MAX_BYTES has them in weights_file(path),
+    which the graph names relative to itself; it moves in before the graph, and a weights file left by an earlier,
+    larger export is removed."""
+    external = sum(p.numel() * p.element_size() for p in module.parameters()) > WEIGHTS_INLINE_MAX_BYTES
+    with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.name}.") as tmp:
+        staged = Path(tmp) / path.name
+        torch.onnx.export(module, args, str(staged), input_names=list(names), output_names=list(outputs),
+                          dynamo=True, dynamic_shapes=dynamic, external_data=external, verbose=False)
+        if weights_file(staged).exists():
+            os.replace(weights_file(staged), weights_file(path))
+        else:
+            weights_file(path).unlink(missing_ok=True)
+        os.replace(staged, path)
 
 
 @torch.no_grad()
