@@ -4,8 +4,8 @@ One frame = the prompt inputs already batched on the device -> the merged prefil
 NMS -> S_draft drafting steps -> K AutoEdit rounds -> poses. Greedy, decode settings from params.yaml (S_draft, K,
 top_k, NMS radius) unless overridden. Random weights: the work per frame does not depend on them (a fixed number of
 steps, no early exit). Reported: median and p90 wall time over the timed frames after a warm-up, and the median of
-each part: the prompt encoding alone, the goal pass on its own (an action pass over the fully masked block) with
-NMS, one action step over the frame's N_g rows.
+each part: the prompt encoding alone (an ASD lite frame's), the merged prefill + goal (a full frame's), the goal
+pass on its own (an action pass over the fully masked block) with NMS, one action step over the frame's N_g rows.
 
 Measured with 1 thread and with torch's default thread count, for the torch planner and for its ONNX
 export under onnxruntime (pipeline.deploy; onnxruntime's intra-op threads set to the same count). Run:
@@ -74,6 +74,8 @@ def measure(planner, inputs, cfg, frames: int, warmup: int) -> dict:
                 "frame_ms_median": float(np.median(total)),
                 "frame_ms_p90": float(np.percentile(total, 90)),
                 "prompt_ms_median": float(np.median(timed_ms(lambda: planner.encode_prompt(inputs), frames, warmup))),
+                "prompt_with_goal_ms_median": float(np.median(timed_ms(
+                    lambda: planner.encode_prompt_with_goal(inputs), frames, warmup))),
                 "goals_ms_median": float(np.median(timed_ms(goals, frames, warmup))),
                 "action_step_ms_median": float(np.median(timed_ms(
                     lambda: planner.action_logits(cache, tokens, rows), frames, warmup))),
@@ -105,7 +107,8 @@ def main() -> None:
                 results[name] = r = measure(runtime, inputs, cfg, args.frames, args.warmup)
                 for key, m in r.items():
                     print(f"{backend}, {threads} thread(s), {key}: {m['frame_ms_median']:.1f} ms/frame (p90 "
-                          f"{m['frame_ms_p90']:.1f}); prompt {m['prompt_ms_median']:.1f}, goal pass + NMS "
+                          f"{m['frame_ms_p90']:.1f}); prompt {m['prompt_ms_median']:.1f} (with the goal "
+                          f"{m['prompt_with_goal_ms_median']:.1f}), goal pass + NMS "
                           f"{m['goals_ms_median']:.1f}, one action step {m['action_step_ms_median']:.1f} ms x "
                           f"{m['action_steps']}")
     report = {
