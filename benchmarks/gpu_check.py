@@ -8,8 +8,9 @@ Parts, on the --model preset (`tiny` by default) with random weights and the dec
 - planner: the torch planner's plans and logits on --device against the same planner's on the CPU;
 - fused_unmasking: plans with decode.unmask_kernel=triton against the torch steps', full and ASD lite frames, on
   --device (a CUDA device: the kernel run for real, not interpreted), and their ms per frame;
-- onnxruntime: the export (pipeline.deploy) checked and timed on each runtime, onnxruntime's CPU provider, its
-  CUDA provider and TensorRT's FP16 engines; a runtime this machine lacks is recorded with the reason.
+- onnxruntime: the export (pipeline.deploy) checked and timed on onnxruntime's CPU provider and its CUDA provider;
+- tensorrt: the same on TensorRT's FP16 engines;
+a runtime this machine lacks is recorded with the reason.
 
     python benchmarks/gpu_check.py --out OUT/gpu_check.json [--device cuda] [--parts environment,planner,...]
                                    [--model paper]
@@ -35,6 +36,7 @@ from pipeline.config import Config, ExportConfig, Schedule, UnmaskKernel, load_c
 from pipeline.decode.asd import lite_plan
 from pipeline.decode.plan import plan
 from pipeline.deploy.graphs import example_inputs
+from pipeline.deploy.runtime import CPU, CUDA, TENSORRT
 from pipeline.io import atomic_write_json
 from pipeline.model.planner import Planner, build_planner
 from pipeline.tokens import ACTION_TOKENS
@@ -125,20 +127,25 @@ def fused_unmasking(device: torch.device, model: str) -> dict:
     return out
 
 
-def onnxruntime_runtimes(device: torch.device, model: str) -> dict:
+def _export_checks(model: str, names: tuple[str, ...]) -> dict:
+    """The export of the `model` planner checked (parity) and timed (latency) on each runtime of `names`, one
+    record per runtime: its figures, why this machine lacks it, or its error."""
     from pipeline.deploy import OnnxPlanner, export_onnx, parity_report
     from pipeline.deploy.checks import parity_misses
     from pipeline.deploy.latency import latency_report
     from pipeline.deploy.runtime import runtimes
 
-    cfg, planner, inputs = _setup(model)
-    out = {}
     with tempfile.TemporaryDirectory() as tmp:
+        available = runtimes(Path(tmp) / "tensorrt")
+        out = {name: {"not_run": available[name].unavailable} for name in names if available[name].unavailable}
+        if len(out) == len(names):
+            return out  # nothing to export for
+        cfg, planner, inputs = _setup(model)
         export_onnx(planner, tmp)
-        for name, runtime in runtimes(Path(tmp) / "tensorrt").items():
-            if runtime.unavailable:
-                out[name] = {"not_run": runtime.unavailable}
+        for name in names:
+            if name in out:
                 continue
+            runtime = available[name]
             try:
                 onnx = OnnxPlanner.load(tmp, planner.spec, planner.tokenizer, providers=runtime.providers)
                 parity = parity_report(planner, onnx, inputs, _decode(cfg))
@@ -150,8 +157,18 @@ def onnxruntime_runtimes(device: torch.device, model: str) -> dict:
     return out
 
 
+def onnxruntime_runtimes(device: torch.device, model: str) -> dict:
+    return _export_checks(model, (CPU, CUDA))
+
+
+def tensorrt_engines(device: torch.device, model: str) -> dict:
+    """A part of its own: TensorRT builds an engine for each new input shape of each graph (minutes in all, on a
+    first run), so gpu_check.sh gives it its own time limit and file, and a slow build loses nothing else."""
+    return _export_checks(model, (TENSORRT,))
+
+
 PARTS = {"environment": environment, "planner": planner_on_device, "fused_unmasking": fused_unmasking,
-         "onnxruntime": onnxruntime_runtimes}
+         "onnxruntime": onnxruntime_runtimes, "tensorrt": tensorrt_engines}
 
 
 def run(out: Path, device: torch.device, parts: list[str], model: str = "tiny") -> dict:

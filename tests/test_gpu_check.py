@@ -19,7 +19,7 @@ def test_every_part_is_recorded_and_a_failing_one_does_not_stop_the_rest(tmp_pat
     monkeypatch.setattr(gpu_check, "FRAMES", 2)
     out = tmp_path / "gpu_check.json"
     gpu_check.main(["--out", str(out), "--device", "cpu", "--parts",
-                    "environment,broken,planner,fused_unmasking,onnxruntime"])
+                    "environment,broken,planner,fused_unmasking,onnxruntime,tensorrt"])
     report = json.loads(out.read_text())
     assert report["model"] == "tiny"
     assert report["broken"]["ok"] is False and "a part that breaks" in report["broken"]["failed"]
@@ -31,7 +31,8 @@ def test_every_part_is_recorded_and_a_failing_one_does_not_stop_the_rest(tmp_pat
     cpu = runtimes["cpu"]
     assert cpu["parity"]["goal_from_prompt_graph"] and cpu["parity"]["final_plans_equal"] == 1.0
     assert cpu["parity_missed"] == [] and cpu["latency"]["full_ms"]["p50"] > 0
+    assert set(runtimes) >= {"cpu", "cuda"} and set(report["tensorrt"]) >= {"ok", "tensorrt"}
     if not torch.cuda.is_available():
         assert runtimes["cuda"]["not_run"].startswith("CUDAExecutionProvider not available")
-        assert runtimes["tensorrt"]["not_run"].startswith("TensorRT not available")
+        assert report["tensorrt"]["tensorrt"]["not_run"].startswith("TensorRT not available")
     assert all(report[name]["seconds"] >= 0 for name in ("environment", "broken", "planner"))
