@@ -267,6 +267,18 @@ def test_loading_checks_the_folder_and_the_models_route_setting(exported, tmp_pa
         OnnxPlanner.load(tmp_path, planner.spec, planner.tokenizer)
 
 
+def test_only_a_route_graph_needs_the_route_and_its_refusal_names_the_graph(exported):
+    planner, out = exported
+    runtime = OnnxPlanner.load(out, planner.spec, planner.tokenizer)
+    inputs = replace(example_inputs(planner, 1), route=None)
+    for encode, file in ((runtime.encode_prompt, "prefill.onnx"), (runtime.encode_prompt_with_goal, "prompt.onnx")):
+        if planner.spec.route_points:
+            with pytest.raises(ValueError, match=rf"{file}: the exported graph needs inputs \['route'\]"):
+                encode(inputs)
+        else:  # camera-only graphs take no route
+            assert encode(inputs).batch_size == 1
+
+
 # The tests judge no speed: budgets no frame misses, but for the one a test makes impossible.
 ANY_SPEED = [f"export.latency_budget_ms.{kind}=1000000.0" for kind in ("full", "lite", "average")]
 QUICK = ["export.latency_rounds=1", "export.latency_warmup=1", "export.runtime=cpu", *ANY_SPEED]

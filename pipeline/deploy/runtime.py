@@ -142,20 +142,21 @@ class OnnxPlanner:
 
     def encode_prompt(self, inputs: PlannerInputs) -> PromptCache:
         """The prompt alone (the prefill graph): a cache without goal logits."""
-        return PromptCache(*self._run(self.prefill_session, inputs))
+        return PromptCache(*self._run(self.prefill_session, PREFILL_FILE, inputs))
 
     def encode_prompt_with_goal(self, inputs: PlannerInputs) -> PromptCache:
         """The merged prefill + goal (the prompt graph): the cache carries the goal logits, which the goal posterior
         reads (pipeline.decode.protocol.goal_log_posterior) instead of an action pass."""
-        return PromptCache(*self._run(self.prompt_session, inputs))
+        return PromptCache(*self._run(self.prompt_session, PROMPT_FILE, inputs))
 
-    def _run(self, session, inputs: PlannerInputs) -> tuple:
-        """(stacked keys, stacked values, validity[, goal logits]) -> (keys per layer, values per layer, ...)."""
+    def _run(self, session, file: str, inputs: PlannerInputs) -> tuple:
+        """`file`'s graph on `inputs`: (stacked keys, stacked values, validity[, goal logits]) -> (keys per layer,
+        values per layer, ...)."""
         feed = {name: getattr(inputs, name) for name in self.prompt_inputs}
         missing = [n for n, v in feed.items() if v is None]
         if missing:
-            raise ValueError(f"encode_prompt: the exported prompt graphs need {missing} (model.route_points="
-                             f"{self.spec.route_points})")
+            raise ValueError(f"{file}: the exported graph needs inputs {missing} (model.route_points="
+                             f"{self.spec.route_points}), the planner inputs have none")
         keys, values, *rest = (torch.from_numpy(a) for a in
                                session.run(None, {n: v.cpu().numpy() for n, v in feed.items()}))
         return tuple(keys), tuple(values), *rest
