@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from data_prep.highway_env import EGO_PARAMS, record_episode, work_units
+from data_prep.highway_env import EGO_PARAMS, CurveSpeedIDMVehicle, make_env, record_episode, work_units
 from pipeline.closed_loop.drivers import Driver, FramePlan, IDMExpert, PDMClosed
 from pipeline.closed_loop.episodes import run_episode
 from pipeline.closed_loop.metrics import EpisodeScore, FrameScore, realised_states, score_episode, scored_frames
 from pipeline.closed_loop.report import Cell, comparisons, paired
 from pipeline.closed_loop.tracker import initial_dynamics, track
-from pipeline.closed_loop.world import HANDOVER, PLAN_FRAMES, centre_states
+from pipeline.closed_loop.world import HANDOVER, PLAN_FRAMES, centre_states, follow_route
 from pipeline.config import FULL, Traffic, load_config
 from pipeline.pdms import constants as C
 from pipeline.pdms.scorer import Scorer
@@ -62,6 +62,39 @@ def test_centre_states_put_the_box_centre_half_a_length_ahead_of_the_rear_axle_i
     rear = np.array([[2.0, 0.0, 0.0, 7.0]])  # 2 m ahead in the ego frame, 7 m/s
     d = EGO_PARAMS.rear_axle_to_center
     np.testing.assert_allclose(centre_states(origin, rear), [[10.0, 7.0 + d, np.pi / 2, 7.0]], atol=1e-12)
+
+
+def test_a_vehicle_off_its_route_is_re_routed_to_the_destination_and_highway_env_has_nothing_to_warn(caplog):
+    env = make_env("roundabout-v0")
+    env.reset(seed=0)
+    route = list(env.vehicle.route)  # the entry, then round the ring from se to the north exit
+    assert route[-1][:2] == ("nx", "nxs")
+
+    def vehicle_on(lane_index) -> CurveSpeedIDMVehicle:
+        lane = env.road.network.get_lane(lane_index)
+        s = lane.length / 2
+        vehicle = CurveSpeedIDMVehicle(env.road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=8.0)
+        assert vehicle.lane_index == lane_index
+        return vehicle
+
+    on = vehicle_on(("se", "ex", 0))
+    follow_route(on, route)
+    assert on.route == route[2:]  # what is left of it
+    missed = vehicle_on(("nx", "ne", 1))  # drove on past the north exit: once round the ring again
+    follow_route(missed, route)
+    ring = ["ne", "wx", "we", "sx", "se", "ex", "ee", "nx", "nxs"]
+    assert missed.route == [("nx", "ne", 1)] + [(a, b, None) for a, b in zip(ring, ring[1:])]
+    gone = vehicle_on(("nxs", "nxr", 0))  # past the destination: nothing left to route to
+    follow_route(gone, route)
+    assert gone.route == [("nxs", "nxr", 0)]
+    follow_route(gone, [])
+    assert gone.route == []
+    with caplog.at_level("WARNING", logger="highway_env"):
+        missed.curve_speed()  # looks ahead along its route
+        assert not caplog.records
+        missed.route = list(route)  # the route it had, which no longer starts where it is
+        missed.curve_speed()
+        assert "does not start after current road" in caplog.text
 
 
 def test_the_idm_expert_driven_closed_loop_is_data_preps_recording(merge_recording):

@@ -69,6 +69,21 @@ class _ExternallyMoved(Vehicle):
         return [self.position + self.speed * t * direction for t in times], [self.heading] * len(times)
 
 
+def follow_route(vehicle: CurveSpeedIDMVehicle, route: list) -> None:
+    """Give `vehicle` what is left of `route` from its lane on. A vehicle off its route (a planner that missed the
+    roundabout's exit or took another turn) is re-routed from there to the route's destination, as a navigation
+    system would (highway-env's shortest path; only its own lane when the destination cannot be reached): a route
+    that no longer starts where the vehicle is would be ignored, the vehicle taking the nearest next lane at every
+    junction, and highway-env logs a warning each time it looks ahead."""
+    ahead = [i for i, r in enumerate(route) if r[:2] == vehicle.lane_index[:2]]
+    if ahead:
+        vehicle.route = route[ahead[0]:]
+    elif route:
+        vehicle.plan_route_to(route[-1][1])
+    else:
+        vehicle.route = []
+
+
 class PlanFollower(_ExternallyMoved):
     """The closed-loop ego: each step moves it to the next queued (x, y, heading, speed) box-centre state in
     highway-env's frame. Keeps the expert's route and target speed, so that the expert can be put back in its place
@@ -263,14 +278,10 @@ class World:
         """(frames, 5) raw states of the IDM expert driving on from the ego's current state in a fork."""
         fork = self.sim.fork(FORK_RADIUS_M)
         ego = fork.ego
-        route = list(getattr(ego, "route", None) or [])
-        lane = ego.lane_index
-        if lane is not None:
-            ahead = [i for i, r in enumerate(route) if r[:2] == lane[:2]]
-            route = route[ahead[0]:] if ahead else route
         expert = CurveSpeedIDMVehicle(fork.road, np.array(ego.position, float), heading=float(ego.heading),
-                                      speed=float(ego.speed), target_lane_index=lane,
-                                      target_speed=float(getattr(ego, "target_speed", ego.speed)), route=route)
+                                      speed=float(ego.speed), target_lane_index=ego.lane_index,
+                                      target_speed=float(getattr(ego, "target_speed", ego.speed)))
+        follow_route(expert, list(getattr(ego, "route", None) or []))
         expert.crashed = bool(ego.crashed)
         fork.set_ego(expert)
         out = np.zeros((frames, 5))
