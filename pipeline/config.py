@@ -599,7 +599,7 @@ class ClosedLoopConfig:
     seed: int = 0  # of the bootstrap
     device: str = "cpu"  # auto | cpu | cuda | cuda:N (one frame at a time: latency is the point)
     torch_threads: int = 1  # intra-op threads while timing frames; 0 = torch's default
-    processes: int = 2  # worker processes, an episode each at a time (0 or 1: the stage's own process)
+    processes: int = 2  # worker processes, each taking the next episode or open-loop cost (0 or 1: in-process)
     out: str = "outputs/closed_loop"
 
     def __post_init__(self) -> None:

@@ -18,12 +18,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from data_prep import shards
 from pipeline.closed_loop.metrics import FLAGS, SUB_SCORES
 from pipeline.closed_loop.report import cells, comparisons, markdown, png, tradeoff_figure
-from pipeline.closed_loop.run import cached_planner, drive_all, held_out_episodes, open_loop_asd_cost
+from pipeline.closed_loop.run import experiment_tasks, run_experiment
 from pipeline.config import Config
-from pipeline.devices import resolve_device
 from pipeline.errors import ConfigError
 from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.tracking import open_store
@@ -70,25 +68,16 @@ def main(argv: list[str] | None = None) -> None:
             if not Path(checkpoint).is_file():
                 raise FileNotFoundError(f"closed_loop.checkpoints: {checkpoint} does not exist")
         start = time.perf_counter()
-        episodes = held_out_episodes(cfg)
-        with tqdm(total=len(episodes), desc="closed loop", unit="episode", file=sys.stderr) as bar:
-            results = drive_all(cfg, cl.processes, bar.update)
-        scores = [s for r in results for s in r.scores]
-        grouped = cells(scores)
-        summaries = {(c.traffic, c.driver): c.summary(cl.bootstrap_resamples, cl.seed) for c in grouped}
-        compared = comparisons(grouped, cl.bootstrap_resamples, cl.seed)
-        open_loop = {}
-        if cl.open_loop:
-            samples = list(shards.read_samples(cfg.data.out, "test"))
-            device = str(resolve_device(cl.device, "closed_loop.device"))
-            for label, checkpoint in zip(cl.labels, cl.checkpoints):
-                planner = cached_planner(checkpoint, device)
-                cost = open_loop_asd_cost(planner, samples, cfg, cl.bootstrap_resamples, cl.seed)
-                if cost is not None:
-                    open_loop[label.upper()] = cost
+        with tqdm(total=len(experiment_tasks(cfg)), desc="closed loop", unit="task", file=sys.stderr) as bar:
+            outcome = run_experiment(cfg, bar.update)
     seconds = time.perf_counter() - start
+    results, open_loop = outcome.episodes, outcome.open_loop
+    scores = [s for r in results for s in r.scores]
+    grouped = cells(scores)
+    summaries = {(c.traffic, c.driver): c.summary(cl.bootstrap_resamples, cl.seed) for c in grouped}
+    compared = comparisons(grouped, cl.bootstrap_resamples, cl.seed)
     table = markdown(summaries, compared, open_loop)
-    metrics = {"episodes": len(episodes), "seconds": seconds,
+    metrics = {"episodes": len(results), "seconds": seconds,
                "cells": {f"{t}/{d}": s for (t, d), s in summaries.items()},
                "comparisons": {f"{c['traffic']}/{c['driver']}_vs_{c['against']}": c for c in compared},
                "open_loop_asd_cost": open_loop}
@@ -101,7 +90,7 @@ def main(argv: list[str] | None = None) -> None:
         if data is not None:
             atomic_write_bytes(path, data)
     print(table, end="")
-    print(f"{len(episodes)} episodes x {len(grouped)} cells in {seconds:.0f} s -> {out}", file=sys.stderr)
+    print(f"{len(results)} episodes x {len(grouped)} cells in {seconds:.0f} s -> {out}", file=sys.stderr)
     _log_run(cfg, metrics, list(files))
 
 

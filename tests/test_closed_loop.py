@@ -3,6 +3,8 @@ replayed traffic, drivers that swerve or fail, the episode metrics and the repor
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 
 import numpy as np
@@ -176,6 +178,31 @@ def test_asd_and_autoedit_are_compared_episode_by_episode():
     found = {(c["driver"], c["against"]): c["mean"] for c in comparisons([full, asd, noedit], 200, 0)}
     assert found == pytest.approx({("sft-asd-edit", "sft-draft_edit-edit"): -15.0,
                                    ("sft-asd-edit", "sft-asd-noedit"): 100 * ((0.7 - 0.6) + (0.4 - 0.5)) / 2})
+
+
+@pytest.mark.parametrize("processes", [0, 2])
+def test_tasks_come_back_in_their_order_and_each_one_ends_once(processes):
+    from pipeline.closed_loop.run import run_tasks
+
+    ticks = []
+    done = run_tasks([functools.partial(pow, 2, i) for i in range(6)], processes, lambda: ticks.append(1))
+    assert done == [1, 2, 4, 8, 16, 32] and len(ticks) == 6
+
+
+def test_the_experiment_is_the_episodes_then_each_checkpoints_open_loop_cost(monkeypatch):
+    from pipeline.closed_loop import run
+
+    monkeypatch.setattr(run, "drive_episode", lambda episode, cfg, strip: (episode.env_id, strip))
+    monkeypatch.setattr(run, "checkpoint_open_loop_cost", lambda c, cfg: None if c == "b.ckpt" else {"mean": c})
+    cfg = load_config(["data.highway_env.envs=[merge-v0,roundabout-v0]", "closed_loop.checkpoints=[a.ckpt,b.ckpt]",
+                       "closed_loop.labels=[sft,rl]", "closed_loop.strips=1", "closed_loop.processes=0"])
+    assert len(run.experiment_tasks(cfg)) == 2 + 2
+    outcome = run.run_experiment(cfg)
+    assert outcome.episodes == [("merge-v0", True), ("roundabout-v0", False)]
+    assert outcome.open_loop == {"SFT": {"mean": "a.ckpt"}}  # a checkpoint with no lite frames has no cost
+    without = run.run_experiment(dataclasses.replace(cfg, closed_loop=dataclasses.replace(cfg.closed_loop,
+                                                                                         open_loop=False)))
+    assert without.episodes == outcome.episodes and without.open_loop == {}
 
 
 def test_stage_drives_a_checkpoint_closed_loop_and_logs_to_mlflow(tmp_path):

@@ -1,6 +1,6 @@
-"""The closed-loop experiment: every driver through every held-out episode (in worker processes, an episode per
-task), each episode scored, a few drawn as frame strips, and the ASD lite frames' open-loop cost on the same
-checkpoints for comparison."""
+"""The closed-loop experiment: every driver through every held-out episode, each episode scored, a few drawn as
+frame strips, and the ASD lite frames' open-loop cost on the same checkpoints for comparison; in worker processes,
+an episode or a checkpoint's open-loop cost per task."""
 
 from __future__ import annotations
 
@@ -8,12 +8,13 @@ import dataclasses
 import functools
 import multiprocessing
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from data_prep import shards
 from data_prep.highway_env import Episode, record_episode, work_units
 from pipeline.closed_loop.drivers import Driver, IDMExpert, PDMClosed, TokenPlanner, decode_for, planner_name
 from pipeline.closed_loop.episodes import EpisodeRun, run_episode
@@ -81,8 +82,7 @@ def strip_of(run: EpisodeRun, frames: int, front: int) -> bytes:
 def drive_episode(episode: Episode, cfg: Config, strip: bool) -> EpisodeResult:
     """Every driver through one episode under every traffic setting, scored; the first planner's runs drawn when
     `strip`."""
-    if cfg.closed_loop.torch_threads:
-        torch.set_num_threads(cfg.closed_loop.torch_threads)
+    _set_threads(cfg)
     expert_recording = record_episode(episode, cfg.data.highway_env)
     drivers, scorer = make_drivers(cfg), Scorer(cfg.pdms)
     front = int(np.argmin(np.abs(cfg.data.render.camera_yaws_deg)))
@@ -100,31 +100,70 @@ def drive_episode(episode: Episode, cfg: Config, strip: bool) -> EpisodeResult:
     return EpisodeResult(scores, strips)
 
 
-def _worker_init() -> None:
-    torch.set_num_threads(1)
+def checkpoint_open_loop_cost(checkpoint: str, cfg: Config) -> dict | None:
+    """open_loop_asd_cost of one checkpoint on the test split's samples (read here: a worker's own)."""
+    _set_threads(cfg)
+    cl = cfg.closed_loop
+    planner = cached_planner(checkpoint, str(resolve_device(cl.device, "closed_loop.device")))
+    samples = list(shards.read_samples(cfg.data.out, "test"))
+    return open_loop_asd_cost(planner, samples, cfg, cl.bootstrap_resamples, cl.seed)
 
 
-def drive_all(cfg: Config, processes: int, progress: Callable[[], None] | None = None) -> list[EpisodeResult]:
-    """drive_episode for every held-out episode, in `processes` worker processes (0 or 1: in this one), in order."""
-    episodes = held_out_episodes(cfg)
-    strips = set(range(cfg.closed_loop.strips))
-    tasks = [(e, cfg, i in strips) for i, e in enumerate(episodes)]
+@dataclass(frozen=True)
+class Outcome:
+    episodes: list[EpisodeResult]  # one per held-out episode, in order
+    open_loop: dict[str, dict]  # checkpoint label (upper case) -> its open-loop ASD cost (closed_loop.open_loop)
+
+
+def experiment_tasks(cfg: Config) -> list[Callable[[], object]]:
+    """The experiment as tasks: drive_episode for each held-out episode, then (closed_loop.open_loop) each
+    checkpoint's open-loop cost. The open-loop tasks are the shorter ones; last in the queue, they fill the workers
+    that finished their episodes while another episode is still being driven."""
+    cl = cfg.closed_loop
+    strips = set(range(cl.strips))
+    tasks: list[Callable[[], object]] = [functools.partial(drive_episode, e, cfg, i in strips)
+                                         for i, e in enumerate(held_out_episodes(cfg))]
+    if cl.open_loop:
+        tasks += [functools.partial(checkpoint_open_loop_cost, c, cfg) for c in cl.checkpoints]
+    return tasks
+
+
+def run_experiment(cfg: Config, progress: Callable[[], None] | None = None) -> Outcome:
+    """experiment_tasks in closed_loop.processes worker processes; `progress` is called as each task ends."""
+    cl = cfg.closed_loop
+    done = run_tasks(experiment_tasks(cfg), cl.processes, progress)
+    labels = cl.labels if cl.open_loop else []
+    episodes, costs = done[:len(done) - len(labels)], done[len(done) - len(labels):]
+    return Outcome(episodes, {label.upper(): c for label, c in zip(labels, costs, strict=True) if c is not None})
+
+
+def run_tasks(tasks: Sequence[Callable[[], object]], processes: int,
+              progress: Callable[[], None] | None = None) -> list:
+    """Each task's result, in the tasks' order, run in `processes` spawned worker processes taking the next task as
+    they come free (0 or 1: in this process)."""
     if processes <= 1:
         results = []
         for task in tasks:
-            results.append(drive_episode(*task))
+            results.append(task())
             if progress:
                 progress()
         return results
     context = multiprocessing.get_context("spawn")  # no forked torch or highway-env state in the workers
     with ProcessPoolExecutor(processes, mp_context=context, initializer=_worker_init) as pool:
-        futures = [pool.submit(drive_episode, *task) for task in tasks]
-        results = []
-        for f in futures:
-            results.append(f.result())
-            if progress:
+        futures = [pool.submit(task) for task in tasks]
+        if progress:
+            for _ in as_completed(futures):
                 progress()
-        return results
+        return [f.result() for f in futures]
+
+
+def _set_threads(cfg: Config) -> None:
+    if cfg.closed_loop.torch_threads:
+        torch.set_num_threads(cfg.closed_loop.torch_threads)
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)
 
 
 def open_loop_asd_cost(planner: Planner, samples: Sequence[Sample], cfg: Config, resamples: int,
