@@ -68,8 +68,9 @@ def main(argv: list[str] | None = None) -> None:
             if not Path(checkpoint).is_file():
                 raise FileNotFoundError(f"closed_loop.checkpoints: {checkpoint} does not exist")
         start = time.perf_counter()
-        with tqdm(total=len(experiment_tasks(cfg)), desc="closed loop", unit="task", file=sys.stderr) as bar:
-            outcome = run_experiment(cfg, bar.update)
+        tasks = experiment_tasks(cfg)
+        with tqdm(total=len(tasks), desc="closed loop", unit="task", file=sys.stderr) as bar:
+            outcome = run_experiment(cfg, tasks, bar.update)
     seconds = time.perf_counter() - start
     results, open_loop = outcome.episodes, outcome.open_loop
     scores = [s for r in results for s in r.scores]

@@ -196,12 +196,13 @@ def test_the_experiment_is_the_episodes_then_each_checkpoints_open_loop_cost(mon
     monkeypatch.setattr(run, "checkpoint_open_loop_cost", lambda c, cfg: None if c == "b.ckpt" else {"mean": c})
     cfg = load_config(["data.highway_env.envs=[merge-v0,roundabout-v0]", "closed_loop.checkpoints=[a.ckpt,b.ckpt]",
                        "closed_loop.labels=[sft,rl]", "closed_loop.strips=1", "closed_loop.processes=0"])
-    assert len(run.experiment_tasks(cfg)) == 2 + 2
-    outcome = run.run_experiment(cfg)
+    tasks = run.experiment_tasks(cfg)
+    assert len(tasks) == 2 + 2
+    outcome = run.run_experiment(cfg, tasks)
     assert outcome.episodes == [("merge-v0", True), ("roundabout-v0", False)]
     assert outcome.open_loop == {"SFT": {"mean": "a.ckpt"}}  # a checkpoint with no lite frames has no cost
-    without = run.run_experiment(dataclasses.replace(cfg, closed_loop=dataclasses.replace(cfg.closed_loop,
-                                                                                         open_loop=False)))
+    without_cfg = dataclasses.replace(cfg, closed_loop=dataclasses.replace(cfg.closed_loop, open_loop=False))
+    without = run.run_experiment(without_cfg, run.experiment_tasks(without_cfg))
     assert without.episodes == outcome.episodes and without.open_loop == {}
 
 

@@ -128,10 +128,12 @@ def experiment_tasks(cfg: Config) -> list[Callable[[], object]]:
     return tasks
 
 
-def run_experiment(cfg: Config, progress: Callable[[], None] | None = None) -> Outcome:
-    """experiment_tasks in closed_loop.processes worker processes; `progress` is called as each task ends."""
+def run_experiment(cfg: Config, tasks: Sequence[Callable[[], object]],
+                   progress: Callable[[], None] | None = None) -> Outcome:
+    """`tasks` (experiment_tasks(cfg)) in closed_loop.processes worker processes; `progress` is called as each task
+    ends."""
     cl = cfg.closed_loop
-    done = run_tasks(experiment_tasks(cfg), cl.processes, progress)
+    done = run_tasks(tasks, cl.processes, progress)
     labels = cl.labels if cl.open_loop else []
     episodes, costs = done[:len(done) - len(labels)], done[len(done) - len(labels):]
     return Outcome(episodes, {label.upper(): c for label, c in zip(labels, costs, strict=True) if c is not None})
