@@ -4,6 +4,7 @@ data:
   out: data/shards
   max_files: 0
   on_error: skip
+  split: source
   samples_per_shard: 64
   processes: 0
   navsim_split: mini

@@ -3,13 +3,12 @@
 #   python -m stages.prepare configs/transfer_metadrive.yaml data.root=/tmp/metadrive_db
 #   python -m stages.evaluate configs/ngsim_route.yaml configs/transfer_metadrive.yaml
 #   python benchmarks/report_transfer.py outputs/ngsim_route/evaluate outputs/transfer/ngsim_route_on_metadrive
-# Nine in ten scenarios are test data (prepare wants a train split too; nothing here trains on it).
+# Every scenario is test data (data.split=test): nothing here trains on it.
 data:
   source: scenarionet
   root: ''
   out: data/metadrive
-  scenarionet:
-    test_fraction: 0.9
+  split: test
 eval:
   checkpoint: outputs/ngsim_route/sft/last.ckpt
   out: outputs/transfer/ngsim_route_on_metadrive

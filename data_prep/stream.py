@@ -24,8 +24,16 @@ from typing import Any
 
 import webdataset as wds
 
-from data_prep.shards import ManifestShard, decode_record, iter_records, manifest_shards
+from data_prep.shards import (
+    ManifestShard,
+    decode_record,
+    iter_records,
+    join_location,
+    manifest_shards,
+    read_manifest,
+)
 from pipeline.config import Config
+from pipeline.errors import DataError
 from pipeline.scene import Sample
 
 
@@ -40,7 +48,11 @@ def _split_shards(location: str, split: str) -> list[ManifestShard]:
     """manifest_shards for a split that must have shards to stream."""
     shards = manifest_shards(location, split)
     if not shards:
-        raise ValueError(f"{location}: the {split} split has no shards (see its manifest.json)")
+        prepared = (read_manifest(location).get("config") or {}).get("data") or {}
+        why = (": it was prepared with data.split=test, every sample in the test split, to evaluate on only"
+               if prepared.get("split") == "test" else "")
+        raise DataError(join_location(location, "manifest.json"), "shards",
+                        f"at least one {split} shard, got none{why}", reason="empty_split")
     return shards
 
 

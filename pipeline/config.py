@@ -52,6 +52,7 @@ def _choices(name: str, values: tuple[str, ...]) -> type[enum.StrEnum]:
 
 
 OnError = _choices("OnError", ("skip", "raise"))
+SplitRule = _choices("SplitRule", ("source", "test"))  # prepare: each source's own train/test rule, or all to test
 ModelSize = _choices("ModelSize", (*PRESETS, "custom"))
 Schedule = _choices("Schedule", ("draft_edit", "asd"))
 Traffic = _choices("Traffic", ("reactive", "replay"))  # closed loop: other vehicles react (IDM/MOBIL) or replay
@@ -175,6 +176,9 @@ class DataConfig:
     out: str = "data/shards"
     max_files: int = 0  # 0 = all
     on_error: OnError = OnError.skip
+    # source: each source's rule (episodes, locations, log hashes, below) splits train and test; test: every sample
+    # goes to the test split, for a folder that is only evaluated on (a cross-dataset test set), and train stays empty
+    split: SplitRule = SplitRule.source
     samples_per_shard: int = 64  # several shards per split even for the default data: workers and ranks split by shard
     processes: int = 0  # worker processes for prepare; 0 = one per available CPU core, 1 = in-process
     navsim_split: str = "mini"  # OpenScene split folder(s) under navsim_logs/, comma-separated ("trainval,test")
@@ -187,6 +191,7 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         _choice(self, "on_error", OnError, "data.on_error")
+        _choice(self, "split", SplitRule, "data.split")
         _require(self.max_files >= 0, "data.max_files", ">= 0 (0 = all)", self.max_files)
         _require(self.samples_per_shard >= 1, "data.samples_per_shard", "a positive count", self.samples_per_shard)
         _require(self.processes >= 0, "data.processes", "0 (one per CPU core) or a positive count", self.processes)

@@ -10,7 +10,8 @@ The manifest records the `data` config less `out` and `processes`, which change 
 the input files (data_prep.inputs). A finished output made with the same config from the same input files is left
 as it is unless --force is given. The new output is written beside the old one and replaces it whole only once
 complete (data_prep.shards.staged_folder): a failed or killed run leaves the old one as it was. Both splits must
-get samples: an empty one is a DataError naming it.
+get samples (with data.split=test, every sample goes to the test split, which alone must get some): an empty one is
+a DataError naming it.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from tqdm import tqdm
 from data_prep import shards, sources
 from data_prep.inputs import input_fingerprint
 from data_prep.skips import SkipReport
-from pipeline.config import Config, to_dict
+from pipeline.config import Config, SplitRule, to_dict
 from pipeline.errors import ConfigError, DataError
 from pipeline.tracking import open_store
 from stages.common import exit_on, parse_args
@@ -93,6 +94,8 @@ def _run_unit(unit: Any) -> _UnitResult:
     samples = []
     try:
         for sample in sources.get_source(cfg.data.source).unit_samples(unit, cfg, report):
+            if cfg.data.split is SplitRule.test:
+                sample.meta["split"] = "test"
             try:
                 samples.append(shards.encode_sample(sample))
             except DataError as err:
@@ -153,8 +156,9 @@ def prepare(cfg: Config, force: bool = False) -> dict:
 
 
 def _require_every_split(cfg: Config, counts: dict[str, int], report: SkipReport) -> None:
-    """Training needs a train split and evaluation a test split: an empty one is an error naming it and the input."""
-    for split in shards.SPLITS:
+    """Training needs a train split and evaluation a test split: an empty one is an error naming it and the input
+    (a data.split=test folder has only a test split)."""
+    for split in shards.SPLITS if cfg.data.split is SplitRule.source else ("test",):
         if counts[split] == 0:
             skipped = ", ".join(f"{n} {reason}" for reason, n in sorted(report.counts.items())) or "none"
             raise DataError(cfg.data.root or f"data.source={cfg.data.source}", f"splits.{split}",

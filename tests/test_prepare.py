@@ -22,6 +22,7 @@ import pytest
 
 from data_prep import shards, sources
 from data_prep.skips import SkipReport
+from data_prep.stream import endless_samples, training_stream
 from pipeline.config import load_config, to_dict
 from pipeline.errors import ConfigError, DataError
 from stages.prepare import main, prepare
@@ -118,6 +119,32 @@ def test_prepare_writes_what_the_source_made(tmp_path, units):
             assert_same(g, w)
 
 
+def test_split_test_puts_every_sample_in_the_test_split_and_a_stream_of_its_train_split_says_why_it_is_empty(
+        tmp_path, units):
+    us = units({"split": "train", "samples": 5}, {"split": "test", "samples": 2}, {"split": "train", "samples": 3})
+    out = tmp_path / "out"
+    manifest = prepare(config(out, "data.split=test"))
+    assert manifest["splits"]["train"]["samples"] == 0 and manifest["splits"]["test"]["samples"] == 10
+    assert manifest["config"]["data"]["split"] == "test" and shard_files(out)[0] == "test-000000.tar"
+    got = list(shards.read_samples(out, "test"))
+    made = [s for u in us for s in unit_samples(u, None, SkipReport("skip"))]  # both of the source's splits, in order
+    assert keys(got) == keys(made) and {s.meta["split"] for s in got} == {"test"}
+    for g, w in zip(got, made):
+        w.meta["split"] = "test"
+        assert_same(g, w)
+    for stream in (lambda: training_stream(str(out)), lambda: next(endless_samples(str(out)))):
+        with pytest.raises(DataError) as e:
+            stream()
+        assert (e.value.file, e.value.field) == (str(out / "manifest.json"), "shards")
+        assert "at least one train shard, got none: it was prepared with data.split=test" in str(e.value)
+
+
+def test_split_test_still_needs_test_samples(tmp_path, units):
+    units({"split": "train", "samples": 2, "bad": [0, 1]})
+    with pytest.raises(DataError, match="at least one test sample from data.source=synthetic, got none"):
+        prepare(config(tmp_path / "out", "data.split=test"))
+
+
 def test_parallel_prepare_writes_the_same_bytes_as_serial(tmp_path, units):
     units(*({"split": "train" if i % 3 else "test", "samples": 1 + i % 4} for i in range(7)))
     serial = prepare(config(tmp_path / "serial"))
@@ -191,6 +218,8 @@ def test_bad_settings_are_config_errors(tmp_path, units):
     units({"split": "train", "samples": 1})
     with pytest.raises(ConfigError, match=r"data.on_error'?: Invalid value 'ignore', expected one of \[skip, raise\]"):
         prepare(config(tmp_path / "out", "data.on_error=ignore"))
+    with pytest.raises(ConfigError, match=r"data.split'?: Invalid value 'train', expected one of \[source, test\]"):
+        prepare(config(tmp_path / "out", "data.split=train"))
     with pytest.raises(ConfigError, match="data.processes: expected 0 .* got -2"):
         prepare(config(tmp_path / "out", "data.processes=-2"))
     units()
