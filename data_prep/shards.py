@@ -83,7 +83,7 @@ class EncodedSample:
     """A Sample as its tar members (no key yet: the writer numbers samples per split)."""
 
     split: str
-    source: str
+    source: str  # what the manifest counts it under: source_name(meta)
     members: dict[str, bytes]
 
 
@@ -180,7 +180,14 @@ def encode_sample(sample: Sample) -> EncodedSample:
         for f, c in np.ndindex(*cams.shape[:2]):
             members[_camera_member(f, c)] = _png(np.ascontiguousarray(cams[f, c]))
     members[DIGEST_MEMBER] = _digest(members).encode()
-    return EncodedSample(split=sample.meta["split"], source=str(sample.meta.get("source", "")), members=members)
+    return EncodedSample(split=sample.meta["split"], source=source_name(sample.meta), members=members)
+
+
+def source_name(meta: dict) -> str:
+    """A sample's source as the manifest counts it: meta["source"], with meta["dataset"] where the source names one
+    (a ScenarioNet database can hold several datasets' exports: `scenarionet/nuscenes`, `scenarionet/waymo`)."""
+    source, dataset = str(meta.get("source", "")), meta.get("dataset")
+    return f"{source}/{dataset}" if dataset else source
 
 
 def _schema_problems(sample: Sample) -> list[str]:

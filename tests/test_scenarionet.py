@@ -268,6 +268,13 @@ def test_prepare_writes_shards_that_read_back(tmp_path):
     assert {s.meta["log"] for s in test} == {"s1"} and test[0].meta["fixes"] == train[0].meta["fixes"]
 
 
+def test_the_manifest_counts_each_dataset_of_a_database_apart(tmp_path):
+    db = one_db(tmp_path, fx.scenario("s0"), fx.scenario("s1", dataset="waymo"), fx.scenario("s2"))
+    manifest = prepare(config(db, f"data.out={tmp_path / 'out'}", "data.processes=1", "data.split=test"))
+    assert manifest["sources"] == {"scenarionet/nuscenes": {"train": 0, "test": 20},
+                                   "scenarionet/waymo": {"train": 0, "test": 10}}
+
+
 # ------------------------------------------------------------------------------------------------ bad input
 
 def _bad(sd, path, value):
