@@ -131,7 +131,7 @@ class ScenarioNetConfig:
     # datasets whose SDC track is every 5th message of a 50 Hz CAN pose stream (nuScenes): re-timed from the poses
     retime_ego: list[str] = field(default_factory=lambda: ["nuscenes"])
     can_hz: float = 50.0  # the CAN pose stream's rate: a dropped message lengthens a step by 1 / can_hz
-    # datasets whose lane speed limits are placeholders (nuScenes' connectors all say 100 km/h): treated as absent
+    # datasets whose lane speed limits carry no information (nuScenes' connectors all say 100 km/h): treated as absent
     ignore_speed_limits: list[str] = field(default_factory=lambda: ["nuscenes"])
     default_speed_limit_mps: float = 13.4  # lanes without a (usable) limit: 30 mph, an urban street's
     default_lane_width_m: float = 3.5  # polygons of lanes that have none, where no neighbour gives a width
